@@ -1,0 +1,224 @@
+"""Multi-task SAC with compositional networks (PaCo) and its stabilisation scheme (A.2.4).
+
+The actor and the twin critics are MLPs of compositional layers. One composition table
+W (T × K) holds a row w_τ per task and is shared by all three networks; it has its own Adam
+optimiser. Every tensor in an update is batched by task: observations are ``(T, B, 39)``.
+
+Variants: ``paco`` masks tasks whose loss exceeds ε out of the update and resets their w to a
+random convex combination of the healthy tasks' w; ``maskout`` only masks; ``vanilla`` does
+neither; ``mtsac`` is the Multi-Task SAC baseline, one plain MLP with the task one-hot in its
+input (W is then the fixed identity).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from paco.config import AgentConfig
+from paco.nn import CompositionalMLP, OneHotMLP
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def build_network(cfg: AgentConfig, num_tasks: int, in_dim: int, out_dim: int) -> nn.Module:
+    if cfg.variant == "mtsac":
+        return OneHotMLP(in_dim, list(cfg.hidden), out_dim, num_tasks)
+    return CompositionalMLP(in_dim, list(cfg.hidden), out_dim, cfg.num_groups)
+
+
+class Actor(nn.Module):
+    """A tanh-Gaussian policy; ``net(obs, w)`` gives the mean and log-std of each action."""
+
+    def __init__(self, net: nn.Module, action_dim: int) -> None:
+        super().__init__()
+        self.net = net
+        self.action_dim = action_dim
+
+    def forward(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        mean, log_std = self.net(obs, w).split(self.action_dim, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        return mean, log_std
+
+    def sample(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        """A reparameterised action in [-1, 1] and its log-probability."""
+        mean, log_std = self(obs, w)
+        std = log_std.exp()
+        u = mean + std * torch.randn_like(mean)
+        action = torch.tanh(u)
+        log_prob = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return action, log_prob
+
+    def deterministic(self, obs: Tensor, w: Tensor) -> Tensor:
+        return torch.tanh(self(obs, w)[0])
+
+
+class TwinCritic(nn.Module):
+    """Two Q-networks of the same shape; ``forward`` returns both, each ``(*lead, B)``."""
+
+    def __init__(self, q1: nn.Module, q2: nn.Module) -> None:
+        super().__init__()
+        self.q1, self.q2 = q1, q2
+
+    def forward(self, obs: Tensor, action: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        x = torch.cat([obs, action], dim=-1)
+        return self.q1(x, w).squeeze(-1), self.q2(x, w).squeeze(-1)
+
+
+class MultiTaskSAC(nn.Module):
+    """The agent: networks, composition table W, per-task temperatures, and the update."""
+
+    def __init__(self, cfg: AgentConfig, num_tasks: int, obs_dim: int, action_dim: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.num_tasks = num_tasks
+        self.target_entropy = -float(action_dim)
+        net = build_network
+        self.actor = Actor(net(cfg, num_tasks, obs_dim, 2 * action_dim), action_dim)
+        self.critic = TwinCritic(
+            net(cfg, num_tasks, obs_dim + action_dim, 1), net(cfg, num_tasks, obs_dim + action_dim, 1)
+        )
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        if cfg.variant == "mtsac":
+            self.register_buffer("composition", torch.eye(num_tasks))
+        else:
+            self.composition = nn.Parameter(torch.randn(num_tasks, cfg.num_groups))
+        self.log_alpha = nn.Parameter(torch.full((num_tasks,), math.log(cfg.init_alpha)))
+        self.register_buffer("extreme_counts", torch.zeros(num_tasks, dtype=torch.long))
+        self.make_optimizers()
+
+    @property
+    def masks_extremes(self) -> bool:
+        return self.cfg.variant in ("paco", "maskout")
+
+    @property
+    def resets_extremes(self) -> bool:
+        return self.cfg.variant == "paco"
+
+    def make_optimizers(self) -> None:
+        """(Re)build the Adam optimisers over the parameters that currently require grad."""
+        cfg = self.cfg
+
+        def adam(params, lr):
+            params = [p for p in params if p.requires_grad]
+            return torch.optim.Adam(params, lr=lr) if params else None
+
+        self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_opt = adam(self.critic.parameters(), cfg.critic_lr)
+        self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr)
+        comp = [self.composition] if isinstance(self.composition, nn.Parameter) else []
+        self.composition_opt = adam(comp, cfg.composition_lr)
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        named = {
+            "actor": self.actor_opt,
+            "critic": self.critic_opt,
+            "alpha": self.alpha_opt,
+            "composition": self.composition_opt,
+        }
+        return {k: v for k, v in named.items() if v is not None}
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, deterministic: bool = False) -> Tensor:
+        """Actions ``(T, B, A)`` for observations ``(T, B, obs_dim)``, one row per task."""
+        if deterministic:
+            return self.actor.deterministic(obs, self.composition)
+        return self.actor.sample(obs, self.composition)[0]
+
+    def update(self, batch: dict[str, Tensor], loss_scale: Tensor | None = None) -> dict[str, Tensor]:
+        """One SAC step on a batch grouped by task (every tensor leads with T, B).
+
+        ``loss_scale`` (T,) multiplies each task's critic loss before the ε test; it is the
+        fault-injection hook for stability studies and is None in normal training.
+        Returns detached per-task statistics.
+        """
+        w = self.composition
+        obs, action, reward = batch["obs"], batch["action"], batch["reward"]
+        next_obs, done = batch["next_obs"], batch["done"]
+        alpha = self.log_alpha.exp().detach()
+        batch_size = obs.shape[1]
+
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor.sample(next_obs, w)
+            tq1, tq2 = self.critic_target(next_obs, next_action, w)
+            target_v = torch.min(tq1, tq2) - alpha[:, None] * next_log_prob
+            target_q = reward + self.cfg.gamma * (1.0 - done) * target_v
+
+        q1, q2 = self.critic(obs, action, w)
+        err1, err2 = q1 - target_q, q2 - target_q
+        if loss_scale is not None:
+            err1, err2 = err1 * loss_scale[:, None].sqrt(), err2 * loss_scale[:, None].sqrt()
+        critic_loss_t = (err1.pow(2) + err2.pow(2)).detach().mean(1)
+        extreme = ~(critic_loss_t <= self.cfg.extreme_loss_threshold)  # NaN counts as extreme
+        keep = ~extreme if self.masks_extremes else torch.ones_like(extreme)
+        n_keep = keep.sum().clamp(min=1) * batch_size
+        # Masking the per-sample errors (not the task losses) keeps an exploded task's
+        # inf/NaN out of the backward pass: its gradient is exactly zero.
+        k = keep[:, None]
+        critic_loss = (
+            torch.where(k, err1, 0).pow(2).sum() + torch.where(k, err2, 0).pow(2).sum()
+        ) / n_keep
+
+        if self.composition_opt is not None:
+            self.composition_opt.zero_grad(set_to_none=True)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        new_action, log_prob = self.actor.sample(obs, w)
+        pq1, pq2 = self.critic(obs, new_action, w.detach())
+        actor_terms = alpha[:, None] * log_prob - torch.min(pq1, pq2)
+        actor_loss_t = actor_terms.detach().mean(1)
+        actor_extreme = ~(actor_loss_t.abs() <= self.cfg.extreme_loss_threshold)
+        extreme = extreme | actor_extreme
+        keep_actor = ~extreme if self.masks_extremes else torch.ones_like(extreme)
+        n_keep_actor = keep_actor.sum().clamp(min=1) * batch_size
+        actor_loss = torch.where(keep_actor[:, None], actor_terms, 0).sum() / n_keep_actor
+        entropy_gap = torch.where(keep_actor[:, None], log_prob.detach() + self.target_entropy, 0)
+        alpha_loss = -(self.log_alpha[:, None] * entropy_gap).sum() / n_keep_actor
+
+        self.actor_opt.zero_grad(set_to_none=True)
+        self.alpha_opt.zero_grad(set_to_none=True)
+        (actor_loss + alpha_loss).backward()
+        self.actor_opt.step()
+        self.alpha_opt.step()
+        if self.composition_opt is not None:
+            self.composition_opt.step()
+
+        with torch.no_grad():
+            src = [p for p in self.critic.parameters()]
+            dst = [p for p in self.critic_target.parameters()]
+            torch._foreach_lerp_(dst, src, self.cfg.tau)
+            self.extreme_counts += extreme.long()
+        if self.resets_extremes:
+            self.reset_extreme_tasks(extreme)
+        return {
+            "critic_loss": critic_loss_t,
+            "actor_loss": actor_loss_t,
+            "alpha": alpha,
+            "extreme": extreme,
+        }
+
+    @torch.no_grad()
+    def reset_extreme_tasks(self, extreme: Tensor) -> None:
+        """Set each extreme task's w to a random convex combination of the healthy tasks' w.
+
+        The reset rows' Adam moments are cleared too, so old momentum does not carry them
+        straight back. With no healthy task there is nothing to mix, and W is left alone.
+        Written without host synchronisation, so it costs nothing when no task exploded.
+        """
+        healthy = (~extreme).to(self.composition.dtype)
+        mix = torch.rand(self.num_tasks, self.num_tasks, device=extreme.device) * healthy
+        mix = mix / mix.sum(dim=1, keepdim=True).clamp(min=1e-12)
+        reset = (extreme & (healthy.sum() > 0))[:, None]
+        w = self.composition
+        w.copy_(torch.where(reset, mix @ w, w))
+        state = self.composition_opt.state.get(w, {})
+        for key in ("exp_avg", "exp_avg_sq"):
+            if key in state:
+                state[key].masked_fill_(reset, 0.0)

@@ -1,0 +1,133 @@
+"""Checkpoint files and run folders: atomic writes, integrity checks, safe loading.
+
+A checkpoint file is a magic line, the SHA-256 of the payload, and a ``torch.save`` payload of
+tensors and plain Python values. Loading checks the magic and the hash, then unpickles with
+``weights_only=True``, so a crafted file cannot run code. Every write goes to a temporary file
+in the same folder and is renamed into place, so a crash never leaves a half-written file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import pickle
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from paco.errors import PacoError
+
+MAGIC = b"PACO-CHECKPOINT v1\n"
+SUFFIX = ".ckpt"
+DEFAULT_ROOT = Path("checkpoints")
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.csv"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the new, never a part."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+
+
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """Write a checkpoint atomically. Refuses tensors holding NaN or Inf."""
+    bad = _first_non_finite(payload)
+    if bad:
+        raise PacoError(f"refusing to write checkpoint {path}: {bad} is NaN or Inf")
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    body = buf.getvalue()
+    digest = hashlib.sha256(body).hexdigest().encode()
+    atomic_write_bytes(path, MAGIC + digest + b"\n" + body)
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """Load and verify a checkpoint file; any problem is a one-line `PacoError` naming it."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise PacoError(f"checkpoint not found: {path}") from None
+    except IsADirectoryError:
+        raise PacoError(f"{path} is a directory, not a checkpoint file") from None
+    except OSError as e:
+        raise PacoError(f"cannot read checkpoint {path}: {e.strerror}") from None
+    if not raw.startswith(MAGIC):
+        raise PacoError(f"{path} is not a paco checkpoint (bad header)")
+    digest, _, body = raw[len(MAGIC):].partition(b"\n")
+    if hashlib.sha256(body).hexdigest().encode() != digest:
+        raise PacoError(f"checkpoint {path} is corrupted or truncated (checksum mismatch)")
+    try:
+        return torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise PacoError(f"checkpoint {path} holds objects that are not plain data: {first}") from None
+
+
+def checkpoint_name(env_steps: int) -> str:
+    return f"step_{env_steps:012d}{SUFFIX}"
+
+
+def run_checkpoints(run_dir: Path) -> list[Path]:
+    """A run's checkpoint files, oldest first."""
+    return sorted((Path(run_dir) / "checkpoints").glob(f"step_*{SUFFIX}"))
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint file, or a run folder meaning its newest checkpoint."""
+    path = Path(path)
+    if path.is_dir():
+        found = run_checkpoints(path)
+        if not found:
+            if (path / "checkpoints").is_dir() or (path / CONFIG_FILE).exists():
+                raise PacoError(f"run folder {path} has no checkpoint yet")
+            raise PacoError(f"{path} is a folder with no paco run or checkpoint in it")
+        return found[-1]
+    if not path.exists():
+        raise PacoError(f"checkpoint not found: {path}")
+    return path
+
+
+def latest_run(root: Path = DEFAULT_ROOT) -> Path:
+    """The run folder under ``root`` whose newest checkpoint was written last."""
+    runs = [p.parent.parent for p in Path(root).glob(f"*/checkpoints/step_*{SUFFIX}")]
+    if not runs:
+        raise PacoError(f"no checkpoints under {root}/; train one with `paco train` or pass --checkpoint")
+    return max(set(runs), key=lambda r: run_checkpoints(r)[-1].stat().st_mtime)
+
+
+def _first_non_finite(obj: Any, where: str = "payload") -> str | None:
+    if isinstance(obj, torch.Tensor):
+        if obj.is_floating_point() and not bool(torch.isfinite(obj).all()):
+            return where
+        return None
+    if isinstance(obj, dict):
+        items = obj.items()
+    elif isinstance(obj, list | tuple):
+        items = enumerate(obj)
+    else:
+        return None
+    for k, v in items:
+        found = _first_non_finite(v, f"{where}.{k}")
+        if found:
+            return found
+    return None

@@ -1,0 +1,257 @@
+"""The ``paco`` command: train, eval, extend, analyze, bench, sweep.
+
+Every subcommand reports bad input as one line on stderr and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+from pathlib import Path
+
+from paco.errors import PacoError
+
+# Subcommands that live in their own modules; each module defines add_arguments(parser)
+# (cheap, no heavy imports) and run(args) -> int.
+EXTERNAL_COMMANDS = {
+    "extend": ("continual.cli", "learn new tasks inside Φ's subspace, growing Φ when needed"),
+    "analyze": ("analysis.cli", "figures and tables from runs, checkpoints and the paper"),
+    "bench": ("paco.bench", "benchmarks: PaCo against plain-MLP and per-sample baselines"),
+    "sweep": ("paco.sweep", "grids of training runs over seeds and variants, on Ray or serially"),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _train_parser(sub: argparse._SubParsersAction) -> None:
+    from paco.config import PRESETS, field_docs
+
+    rows = "\n".join(f"  {name:<32} {tp:<8} {default}" for name, tp, default in field_docs())
+    p = sub.add_parser(
+        "train",
+        help="train PaCo (or a variant) on Meta-World",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Train a multi-task SAC agent with compositional networks on Meta-World v3.\n"
+            "Settings apply in this order: --preset, --config FILE.toml, --set key=value, "
+            "then the flags below."
+        ),
+        epilog=(
+            f"presets: {', '.join(PRESETS)} (default: paper = Tables 7 and 8, MT10-rand)\n"
+            "  quick: 3 tasks, sized to learn on a 2-core CPU in under 20 minutes\n"
+            "  smoke: a few hundred steps, for tests\n\n"
+            f"config keys for --set and --config (name, type, default in the paper preset):\n{rows}"
+        ),
+    )
+    p.add_argument("--preset", default="paper", help="named configuration (default: paper)")
+    p.add_argument("--config", type=Path, help="TOML file with [env] and [agent] tables")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config key, e.g. --set agent.num_groups=3 (repeatable)")
+    p.add_argument("--benchmark", choices=["mt10", "mt50"])
+    p.add_argument("--tasks", help="comma-separated Meta-World tasks (instead of --benchmark)")
+    p.add_argument("--goals", choices=["random", "fixed"])
+    p.add_argument("--variant", choices=["paco", "maskout", "vanilla", "mtsac"])
+    p.add_argument("--steps", type=int, help="total env steps over all tasks")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device", help="auto, cpu or cuda")
+    p.add_argument("--episode-length", type=int)
+    p.add_argument("--eval-every", type=int, help="env steps between evaluations")
+    p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
+    p.add_argument("--save-buffer", action="store_true",
+                   help="store the replay buffer in checkpoints (exact resume, larger files)")
+    p.add_argument("--run-dir", type=Path, help="run folder (default: checkpoints/<run name>)")
+    p.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue a stopped run")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --run-dir")
+    p.add_argument("--inject-fault", metavar="TASK@STEP:SCALE",
+                   help="multiply TASK's critic loss by SCALE from env step STEP on (stability tests)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _eval_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluate a checkpoint: per-task success table")
+    p.add_argument("--checkpoint", type=Path,
+                   help="checkpoint file or run folder (default: newest under checkpoints/)")
+    p.add_argument("--episodes", type=int, help="episodes per task (default: the run's)")
+    p.add_argument("--seed", type=int, default=12345, help="evaluation seed")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="paco", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"paco {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _train_parser(sub)
+    _eval_parser(sub)
+    for name, (module, help_text) in EXTERNAL_COMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name != module:
+                raise
+            continue
+        mod.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+    return parser
+
+
+def _version() -> str:
+    from paco import __version__
+
+    return __version__
+
+
+def train_config_from_args(args: argparse.Namespace):
+    """The `TrainConfig` that a ``paco train`` command line describes."""
+    from paco import config as C
+
+    cfg = C.preset(args.preset)
+    if args.config:
+        cfg = C.apply_overrides(cfg, C.load_toml(args.config))
+    cfg = C.apply_overrides(cfg, C.parse_set(args.set))
+    flags = {
+        "env.benchmark": args.benchmark,
+        "env.goals": args.goals,
+        "agent.variant": args.variant,
+        "total_steps": args.steps,
+        "seed": args.seed,
+        "device": args.device,
+        "env.episode_length": args.episode_length,
+        "eval_every": args.eval_every,
+        "eval_episodes": args.eval_episodes,
+    }
+    if args.save_buffer:
+        flags["save_buffer"] = True
+    if args.tasks is not None:
+        flags["env.tasks"] = [t for t in args.tasks.split(",") if t.strip()]
+        if not flags["env.tasks"]:
+            raise PacoError("--tasks needs at least one task name")
+    elif args.benchmark:
+        flags["env.tasks"] = []
+    cfg = C.apply_overrides(cfg, {k: v for k, v in flags.items() if v is not None})
+    cfg = C.validate(cfg)
+    from paco.envs import task_list
+
+    resolved = task_list(cfg.env)  # resolves aliases once, with the notice
+    if cfg.env.tasks:
+        cfg = C.apply_overrides(cfg, {"env.tasks": list(resolved)})
+    return cfg
+
+
+def _parse_fault(text: str | None, tasks: list[str]):
+    if text is None:
+        return None
+    from paco.envs import resolve_task
+    from paco.train import FaultInjection
+
+    try:
+        task, rest = text.split("@")
+        step, scale = rest.split(":")
+        fault = FaultInjection(resolve_task(task), int(step), float(scale))
+    except ValueError:
+        raise PacoError(f"--inject-fault expects TASK@STEP:SCALE, got {text!r}") from None
+    if fault.task not in tasks:
+        raise PacoError(f"--inject-fault task {fault.task} is not one of the run's tasks")
+    return fault
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from paco.checkpoint import CONFIG_FILE, DEFAULT_ROOT
+    from paco.config import from_dict
+    from paco.envs import task_list
+    from paco.evaluate import format_table
+    from paco.train import train
+
+    if args.resume:
+        run_dir = args.resume
+        if not (run_dir / CONFIG_FILE).exists():
+            raise PacoError(f"cannot resume: {run_dir} is not a paco run folder (no {CONFIG_FILE})")
+        cfg = from_dict(json.loads((run_dir / CONFIG_FILE).read_text())["config"])
+    else:
+        cfg = train_config_from_args(args)
+        run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset, cfg)
+    tasks = list(task_list(cfg.env))
+    fault = _parse_fault(args.inject_fault, tasks)
+    print(f"run folder: {run_dir}", file=sys.stderr)
+    result = train(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,
+                   progress=not args.no_progress, fault=fault)
+    if result.stopped_by_signal is not None:
+        print(f"stopped at {result.env_steps} env steps; continue with "
+              f"`paco train --resume {run_dir}`", file=sys.stderr)
+        return 128 + result.stopped_by_signal
+    print(f"\nfinal evaluation after {result.env_steps} env steps "
+          f"({result.wall_time / 60:.1f} min):")
+    print(format_table(result.tasks, result.success))
+    print(f"\nrun folder: {run_dir}")
+    return 0
+
+
+def _run_name(preset: str, cfg) -> str:
+    what = cfg.env.benchmark if not cfg.env.tasks else f"{len(cfg.env.tasks)}tasks"
+    if len(cfg.env.tasks) == 1:
+        what = cfg.env.tasks[0]
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return f"{preset}-{cfg.agent.variant}-{what}-{cfg.env.goals}-s{cfg.seed}-{stamp}"
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from paco.checkpoint import latest_run
+    from paco.envs import make_vector_env
+    from paco.evaluate import evaluate, format_table
+    from paco.policy import load
+
+    path = args.checkpoint or latest_run()
+    if args.episodes is not None and args.episodes < 1:
+        raise PacoError("--episodes must be >= 1")
+    policy = load(path)
+    cfg = policy.config
+    episodes = args.episodes or cfg.eval_episodes
+    envs = make_vector_env(policy.tasks, cfg.env, cfg.seed)
+    agent = policy.agent
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(obs, dtype=torch.float32)[:, None]
+        return agent.act(x, deterministic=True)[:, 0].numpy()
+
+    success = evaluate(act, envs, episodes, args.seed)
+    envs.close()
+    if args.json:
+        print(json.dumps({
+            "checkpoint": str(policy.path),
+            "episodes": episodes,
+            "success": dict(zip(policy.tasks, map(float, success), strict=True)),
+            "mean_success": float(success.mean()),
+        }, indent=2))
+    else:
+        print(f"checkpoint: {policy.path}  ({episodes} episodes per task)")
+        print(format_table(policy.tasks, success))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "train":
+            return run_train(args)
+        if args.command == "eval":
+            return run_eval(args)
+        module = importlib.import_module(EXTERNAL_COMMANDS[args.command][0])
+        return int(module.run(args) or 0)
+    except PacoError as e:
+        print(f"paco {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"paco {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,133 @@
+"""Meta-World 3 environments: task names, ``-v2`` aliases, vector envs with one env per task.
+
+Every vector env here has one sub-environment per task, in task order, so that a step yields
+one transition per task and tensors stay batched by task. Each sub-environment is made with
+``gym.make("Meta-World/MT1", env_name=...)``, whose 50 goals come from the run's seed.
+"""
+
+from __future__ import annotations
+
+import difflib
+import sys
+from collections.abc import Sequence
+from functools import partial
+
+import gymnasium as gym
+import metaworld  # noqa: F401  (registers the Meta-World/* environments)
+import numpy as np
+from metaworld import env_dict
+
+from paco.config import EnvConfig
+from paco.errors import PacoError
+
+ALL_TASKS: tuple[str, ...] = tuple(env_dict.ALL_V3_ENVIRONMENTS)
+BENCHMARKS: dict[str, tuple[str, ...]] = {
+    "mt10": tuple(env_dict.MT10_V3),
+    "mt50": tuple(env_dict.MT50_V3),
+}
+OBS_DIM = 39
+ACTION_DIM = 4
+
+
+def resolve_task(name: str, notify: bool = True) -> str:
+    """The Meta-World 3 name of a task; a paper ``-v2`` name maps to ``-v3`` with a notice."""
+    name = name.strip()
+    if name in ALL_TASKS:
+        return name
+    if name.endswith("-v2") and name[:-3] + "-v3" in ALL_TASKS:
+        new = name[:-3] + "-v3"
+        if notify:
+            print(f"note: {name} is the paper's Meta-World V2 name; using {new}", file=sys.stderr)
+        return new
+    close = difflib.get_close_matches(name.replace("-v2", "-v3"), ALL_TASKS, n=1, cutoff=0.5)
+    hint = f"; did you mean {close[0]}?" if close else "; see metaworld's task list"
+    raise PacoError(f"unknown task {name!r}{hint}")
+
+
+def resolve_tasks(names: Sequence[str]) -> tuple[str, ...]:
+    tasks = tuple(resolve_task(n) for n in names)
+    duplicates = sorted({t for t in tasks if tasks.count(t) > 1})
+    if duplicates:
+        raise PacoError(f"task listed twice: {', '.join(duplicates)}")
+    return tasks
+
+
+def task_list(env: EnvConfig) -> tuple[str, ...]:
+    """The run's tasks: ``env.tasks`` if given, else the benchmark's."""
+    if env.tasks:
+        return resolve_tasks(env.tasks)
+    return BENCHMARKS[env.benchmark]
+
+
+def short_name(task: str) -> str:
+    """``drawer-open-v3`` -> ``drawer-open``, for plots and tables."""
+    return task.rsplit("-v", 1)[0]
+
+
+def _make_task_env(task: str, env: EnvConfig, seed: int, render: bool = False) -> gym.Env:
+    kwargs = {}
+    if render:
+        kwargs = {"render_mode": "rgb_array", "camera_name": "corner"}
+    e = gym.make(
+        "Meta-World/MT1",
+        env_name=task,
+        seed=seed,
+        max_episode_steps=env.episode_length,
+        reward_function_version=env.reward_version,
+        terminate_on_success=False,
+        disable_env_checker=True,
+        **kwargs,
+    )
+    if env.goals == "fixed":
+        # MT10-fixed: the first of the task's 50 seeded goals, for the whole run.
+        e.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+        e.unwrapped.set_task(e.get_wrapper_attr("tasks")[0])
+    return e
+
+
+def make_vector_env(tasks: Sequence[str], env: EnvConfig, seed: int) -> gym.vector.VectorEnv:
+    """One sub-env per task; ``seed`` fixes the goal sets, so train and eval share goals."""
+    fns = [partial(_make_task_env, t, env, seed) for t in tasks]
+    cls = gym.vector.AsyncVectorEnv if env.vector_strategy == "async" else gym.vector.SyncVectorEnv
+    return cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def make_render_env(task: str, env: EnvConfig, seed: int) -> gym.Env:
+    """A single task env that renders RGB frames offscreen (for videos)."""
+    return _make_task_env(task, env, seed, render=True)
+
+
+def metaworld_settings(env: EnvConfig) -> dict[str, object]:
+    """The Meta-World settings recorded with every run."""
+    return {
+        "reward_function_version": env.reward_version,
+        "max_episode_steps": env.episode_length,
+        "goals": env.goals,
+        "goal_observable": True,
+        "num_goals_per_task": 50,
+        "terminate_on_success": False,
+        "vector_strategy": env.vector_strategy,
+    }
+
+
+def step_success(info: dict, num_envs: int) -> np.ndarray:
+    """Which sub-envs reported ``success`` 1 on this step, including those that just ended.
+
+    In gymnasium's same-step autoreset, an env that ended returns its reset info, and the
+    info of its last step moves to ``info["final_info"]``.
+    """
+    out = np.zeros(num_envs, dtype=bool)
+    for source in (info, info.get("final_info") or {}):
+        if "success" in source:
+            out |= (np.asarray(source["success"], dtype=float) >= 1.0) & source["_success"]
+    return out
+
+
+def true_next_obs(obs: np.ndarray, info: dict) -> np.ndarray:
+    """The observation each transition really led to (the final one where an episode ended)."""
+    if "_final_obs" not in info or not info["_final_obs"].any():
+        return obs
+    mask = info["_final_obs"]
+    out = obs.copy()
+    out[mask] = np.stack(info["final_obs"][mask])
+    return out

@@ -1,0 +1,114 @@
+"""Compositional layers: task parameters θ_τ = Φ w_τ, one Linear layer at a time (eq. 5).
+
+A `CompositionalLinear` holds K weight groups V (K, in, out) and K bias groups b (K, out).
+For a task with compositional vector w (K,), it acts as the Linear layer with weight
+Σ_k w_k V_k and bias Σ_k w_k b_k. The weights are composed first (one small matmul of W with
+Φ), then the batch goes through one batched matmul per task. The batch is never expanded
+K-fold, so the layer costs about what a plain Linear layer costs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+class CompositionalLinear(nn.Module):
+    """A Linear layer whose weight and bias are a w-weighted sum of K parameter groups.
+
+    ``forward(x, w)`` takes x of shape ``(*lead, B, in)`` and w of shape ``(*lead, K)`` and
+    returns ``(*lead, B, out)``. One task: x ``(B, in)``, w ``(K,)``. A batch grouped by
+    task: x ``(T, B, in)``, w ``(T, K)``.
+    """
+
+    def __init__(self, in_features: int, out_features: int, num_groups: int) -> None:
+        super().__init__()
+        if min(in_features, out_features, num_groups) < 1:
+            raise ValueError(
+                f"in_features, out_features and num_groups must be >= 1, got "
+                f"{in_features}, {out_features}, {num_groups}"
+            )
+        self.in_features = in_features
+        self.out_features = out_features
+        self.weight = nn.Parameter(torch.empty(num_groups, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(num_groups, out_features))
+        self.reset_parameters()
+
+    @property
+    def num_groups(self) -> int:
+        return self.weight.shape[0]
+
+    def reset_parameters(self) -> None:
+        """Identical initialisation (A.2.1): draw one group as nn.Linear would, copy it K times."""
+        bound = 1.0 / math.sqrt(self.in_features)
+        with torch.no_grad():
+            first_w = torch.empty(self.in_features, self.out_features).uniform_(-bound, bound)
+            first_b = torch.empty(self.out_features).uniform_(-bound, bound)
+            self.weight.copy_(first_w.expand_as(self.weight))
+            self.bias.copy_(first_b.expand_as(self.bias))
+
+    def compose(self, w: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-task weight ``(L, in, out)`` and bias ``(L, out)`` for w of shape ``(L, K)``."""
+        weight = (w @ self.weight.flatten(1)).view(-1, self.in_features, self.out_features)
+        return weight, w @ self.bias
+
+    def forward(self, x: Tensor, w: Tensor) -> Tensor:
+        k = self.num_groups
+        if w.shape[-1] != k:
+            raise ValueError(f"w must end in K={k}, got shape {tuple(w.shape)}")
+        if x.dim() != w.dim() + 1 or x.shape[:-2] != w.shape[:-1]:
+            raise ValueError(
+                f"x must be (*lead, B, {self.in_features}) for w of shape (*lead, {k}); "
+                f"got x {tuple(x.shape)} and w {tuple(w.shape)}"
+            )
+        if x.shape[-1] != self.in_features:
+            raise ValueError(f"x must end in in_features={self.in_features}, got {x.shape[-1]}")
+        lead = w.shape[:-1]
+        weight, bias = self.compose(w.reshape(-1, k))
+        flat_x = x.reshape(weight.shape[0], x.shape[-2], self.in_features)
+        y = torch.baddbmm(bias.unsqueeze(1), flat_x, weight)
+        return y.view(*lead, x.shape[-2], self.out_features)
+
+    def extra_repr(self) -> str:
+        return f"in={self.in_features}, out={self.out_features}, K={self.num_groups}"
+
+
+class CompositionalMLP(nn.Module):
+    """An MLP of `CompositionalLinear` layers with ReLU between them, output layer included."""
+
+    def __init__(self, in_features: int, hidden: list[int], out_features: int, num_groups: int):
+        super().__init__()
+        sizes = [in_features, *hidden, out_features]
+        self.layers = nn.ModuleList(
+            CompositionalLinear(a, b, num_groups) for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+        )
+
+    def forward(self, x: Tensor, w: Tensor) -> Tensor:
+        for i, layer in enumerate(self.layers):
+            x = layer(x, w)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x
+
+
+class OneHotMLP(nn.Module):
+    """The Multi-Task SAC network: one shared plain MLP with the task's one-hot w in its input.
+
+    It takes the same ``(x, w)`` arguments as `CompositionalMLP`; with W fixed to the identity,
+    each task's w is its one-hot code.
+    """
+
+    def __init__(self, in_features: int, hidden: list[int], out_features: int, num_tasks: int):
+        super().__init__()
+        sizes = [in_features + num_tasks, *hidden]
+        layers: list[nn.Module] = []
+        for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+            layers += [nn.Linear(a, b), nn.ReLU()]
+        layers.append(nn.Linear(sizes[-1], out_features))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: Tensor, w: Tensor) -> Tensor:
+        code = w.unsqueeze(-2).expand(*x.shape[:-1], w.shape[-1])
+        return self.net(torch.cat([x, code], dim=-1))

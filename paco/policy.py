@@ -1,0 +1,93 @@
+"""Loading trained agents: ``paco.load(path)`` gives a `Policy` that acts per task."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from paco.agent import MultiTaskSAC
+from paco.checkpoint import read_checkpoint, resolve_checkpoint
+from paco.config import TrainConfig, from_dict
+from paco.envs import ACTION_DIM, OBS_DIM, resolve_task
+from paco.errors import PacoError
+
+
+def agent_from_checkpoint(ckpt: dict[str, Any], source: Path | str = "checkpoint") -> MultiTaskSAC:
+    """Rebuild the agent a checkpoint describes and load its weights (optimisers included)."""
+    try:
+        config = from_dict(ckpt["config"])
+        agent = MultiTaskSAC(config.agent, len(ckpt["tasks"]), OBS_DIM, ACTION_DIM)
+        agent.load_state_dict(ckpt["agent"])
+        if "optimizers" in ckpt:
+            for name, opt in agent.optimizers().items():
+                opt.load_state_dict(ckpt["optimizers"][name])
+    except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        raise PacoError(f"{source} does not fit this version of paco: {first}") from None
+    return agent
+
+
+def load_checkpoint(path: str | Path) -> tuple[dict[str, Any], Path]:
+    """A verified checkpoint dict from a file or a run folder (its newest checkpoint)."""
+    file = resolve_checkpoint(path)
+    return read_checkpoint(file), file
+
+
+class Policy:
+    """A trained multi-task policy: ``act(obs, task)`` for any of its ``tasks``."""
+
+    def __init__(self, agent: MultiTaskSAC, tasks: list[str], config: TrainConfig, path: Path):
+        self.agent = agent.eval()
+        self.tasks = list(tasks)
+        self.config = config
+        self.path = path
+
+    @property
+    def num_groups(self) -> int:
+        """K, the number of parameter groups (the one-hot width for ``mtsac``)."""
+        return int(self.agent.composition.shape[1])
+
+    @property
+    def composition(self) -> torch.Tensor:
+        """The T × K composition table W, one row w_τ per task."""
+        return self.agent.composition.detach().clone()
+
+    def task_index(self, task: str | int) -> int:
+        if isinstance(task, int | np.integer):
+            if not 0 <= task < len(self.tasks):
+                raise PacoError(f"task index {task} out of range for {len(self.tasks)} tasks")
+            return int(task)
+        name = resolve_task(task, notify=False)
+        if name not in self.tasks:
+            raise PacoError(f"task {name} is not in this checkpoint; it has {', '.join(self.tasks)}")
+        return self.tasks.index(name)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, task: str | int, deterministic: bool = True) -> np.ndarray:
+        """Actions ``(B, 4)`` for Meta-World observations ``(B, 39)`` of one task."""
+        obs = np.asarray(obs, dtype=np.float32)
+        single = obs.ndim == 1
+        if single:
+            obs = obs[None]
+        if obs.ndim != 2 or obs.shape[1] != OBS_DIM:
+            raise PacoError(f"obs must have shape (B, {OBS_DIM}), got {tuple(obs.shape)}")
+        t = self.task_index(task)
+        w = self.agent.composition[t]
+        x = torch.from_numpy(obs)
+        if deterministic:
+            action = self.agent.actor.deterministic(x, w)
+        else:
+            action = self.agent.actor.sample(x, w)[0]
+        out = action.numpy()
+        assert out.shape[-1] == ACTION_DIM
+        return out[0] if single else out
+
+
+def load(path: str | Path) -> Policy:
+    """Load a checkpoint file, or a run folder's newest checkpoint, as a `Policy`."""
+    ckpt, file = load_checkpoint(path)
+    agent = agent_from_checkpoint(ckpt, file)
+    return Policy(agent, ckpt["tasks"], from_dict(ckpt["config"]), file)

@@ -1,0 +1,413 @@
+"""The training loop: collect with one env per task, update, evaluate, checkpoint, resume.
+
+A run folder holds ``config.json`` (full config, versions, Meta-World settings, seed),
+``metrics.csv`` (one row per evaluation) and ``checkpoints/step_<env steps>.ckpt``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import platform
+import random
+import shutil
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from paco.agent import MultiTaskSAC
+from paco.buffer import TaskReplayBuffer
+from paco.checkpoint import (
+    CONFIG_FILE,
+    METRICS_FILE,
+    atomic_write_bytes,
+    atomic_write_json,
+    checkpoint_name,
+    read_checkpoint,
+    run_checkpoints,
+    save_checkpoint,
+)
+from paco.config import TrainConfig, from_dict, to_dict, validate
+from paco.envs import (
+    ACTION_DIM,
+    OBS_DIM,
+    make_vector_env,
+    metaworld_settings,
+    step_success,
+    task_list,
+    true_next_obs,
+)
+from paco.errors import PacoError
+from paco.evaluate import evaluate
+from paco.policy import agent_from_checkpoint
+
+KEEP_CHECKPOINTS = 3
+EVAL_SEED_OFFSET = 1_000_003
+
+
+def versions() -> dict[str, str]:
+    """Versions of paco and of what its results depend on."""
+    out = {"python": platform.python_version()}
+    for pkg in ("paco", "torch", "metaworld", "mujoco", "gymnasium", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise PacoError("--device cuda was asked for, but torch sees no CUDA GPU; use --device cpu")
+    return torch.device(name)
+
+
+@dataclass
+class FaultInjection:
+    """Multiply one task's critic loss by ``scale`` from ``at_step`` env steps on (for tests)."""
+
+    task: str
+    at_step: int
+    scale: float
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    tasks: list[str]
+    success: np.ndarray
+    env_steps: int
+    wall_time: float
+    stopped_by_signal: int | None = None
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM ask the loop to checkpoint and stop; a second Ctrl-C exits at once."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopFlag:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.signum is not None:
+            print("\ninterrupted again: exiting now without a checkpoint", file=sys.stderr)
+            raise SystemExit(128 + signum)
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: writing a checkpoint, then stopping "
+              "(press Ctrl-C again to exit at once)", file=sys.stderr)
+
+
+def _seed_everything(seed: int) -> np.random.Generator:
+    random.seed(seed)
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def _rng_state(np_rng: np.random.Generator) -> dict[str, Any]:
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": json.dumps(np_rng.bit_generator.state),
+        "python": json.dumps(random.getstate()),
+    }
+
+
+def _restore_rng(state: dict[str, Any], np_rng: np.random.Generator) -> None:
+    torch.set_rng_state(state["torch"])
+    np_rng.bit_generator.state = json.loads(state["numpy"])
+    py = json.loads(state["python"])
+    random.setstate((py[0], tuple(py[1]), py[2]))
+
+
+class MetricsLog:
+    """``metrics.csv``, rewritten atomically on every row, so it never holds a partial line."""
+
+    def __init__(self, path: Path, tasks: list[str]) -> None:
+        self.path = path
+        self.tasks = tasks
+        self.rows: list[dict[str, Any]] = []
+
+    def load(self, up_to_env_steps: int) -> None:
+        """Keep the rows up to a checkpoint's step (later ones are redone after resume)."""
+        if not self.path.exists():
+            return
+        with open(self.path, newline="") as f:
+            self.rows = [r for r in csv.DictReader(f) if int(r["env_steps"]) <= up_to_env_steps]
+        self._write()
+
+    def append(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+        self._write()
+
+    def _write(self) -> None:
+        if not self.rows:
+            atomic_write_bytes(self.path, b"")
+            return
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=list(self.rows[0].keys()), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(self.rows)
+        atomic_write_bytes(self.path, buf.getvalue().encode())
+
+
+def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse to clobber an existing run unless ``--resume`` or ``--overwrite`` says so."""
+    if resume:
+        if not (run_dir / CONFIG_FILE).exists():
+            raise PacoError(f"cannot resume: {run_dir} is not a paco run folder (no {CONFIG_FILE})")
+        return
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not overwrite:
+            raise PacoError(
+                f"run folder {run_dir} already exists; use --resume to continue it or "
+                "--overwrite to replace it"
+            )
+        shutil.rmtree(run_dir)
+    try:
+        (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise PacoError(f"cannot create run folder {run_dir}: {e.strerror}") from None
+
+
+def _newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
+    for path in reversed(run_checkpoints(run_dir)):
+        try:
+            return read_checkpoint(path)
+        except PacoError as e:
+            print(f"warning: {e}; trying an older checkpoint", file=sys.stderr)
+    return None
+
+
+def train(
+    config: TrainConfig,
+    run_dir: Path,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    fault: FaultInjection | None = None,
+) -> RunResult:
+    """Train (or resume) a run and return its final per-task evaluation."""
+    run_dir = Path(run_dir)
+    prepare_run_dir(run_dir, resume, overwrite)
+    ckpt = None
+    if resume:
+        saved = json.loads((run_dir / CONFIG_FILE).read_text())
+        config = from_dict(saved["config"])
+        ckpt = _newest_valid_checkpoint(run_dir)
+    config = validate(config)
+    tasks = list(task_list(config.env))
+    num_tasks = len(tasks)
+    device = resolve_device(config.device)
+    np_rng = _seed_everything(config.seed)
+
+    agent = MultiTaskSAC(config.agent, num_tasks, OBS_DIM, ACTION_DIM)
+    capacity = max(1, config.buffer_size // num_tasks)
+    buffer = TaskReplayBuffer(num_tasks, capacity, OBS_DIM, ACTION_DIM, device)
+    metrics = MetricsLog(run_dir / METRICS_FILE, tasks)
+    env_steps = updates = 0
+    if ckpt is not None:
+        agent = agent_from_checkpoint(ckpt, run_dir)
+        env_steps, updates = ckpt["env_steps"], ckpt["updates"]
+        _restore_rng(ckpt["rng"], np_rng)
+        if "buffer" in ckpt:
+            buffer.load_state_dict(ckpt["buffer"])
+        metrics.load(env_steps)
+        print(f"resuming {run_dir} at {env_steps} env steps", file=sys.stderr)
+    elif resume:
+        print(f"no valid checkpoint in {run_dir}; starting it from step 0", file=sys.stderr)
+        metrics.load(0)
+    if not resume or ckpt is None:
+        atomic_write_json(run_dir / CONFIG_FILE, {
+            "config": to_dict(config),
+            "tasks": tasks,
+            "seed": config.seed,
+            "versions": versions(),
+            "metaworld": metaworld_settings(config.env),
+            "device": str(device),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        })
+    agent.to(device)
+    if ckpt is not None:  # optimiser state follows the parameters to the device
+        agent.make_optimizers()
+        for name, opt in agent.optimizers().items():
+            opt.load_state_dict(ckpt["optimizers"][name])
+
+    envs = make_vector_env(tasks, config.env, config.seed)
+    eval_envs = make_vector_env(tasks, config.env, config.seed)
+    per_task_batch = max(1, config.agent.batch_size // num_tasks)
+    total_vsteps = -(-config.total_steps // num_tasks)
+    vstep = env_steps // num_tasks
+    fault_index = tasks.index(fault.task) if fault else None
+
+    obs, _ = envs.reset(seed=[config.seed * 7919 + vstep + i for i in range(num_tasks)])
+    envs.action_space.seed(int(np_rng.integers(2**31)))
+    stats = _StatsAccumulator(num_tasks, device)
+    last_success = float(metrics.rows[-1]["mean_success"]) if metrics.rows else float("nan")
+    bar = tqdm(total=total_vsteps * num_tasks, initial=env_steps, unit="step", unit_scale=True,
+               dynamic_ncols=True, disable=not progress, file=sys.stderr, mininterval=1.0)
+    bar.set_postfix_str(f"success={last_success:.2f}")
+    start, timer_steps = time.time(), env_steps
+    result = RunResult(run_dir, tasks, np.full(num_tasks, np.nan), env_steps, 0.0)
+
+    def policy(o: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(o, dtype=torch.float32, device=device)[:, None]
+        return agent.act(x, deterministic=True)[:, 0].cpu().numpy()
+
+    def checkpoint() -> None:
+        payload = {
+            "format": 1,
+            "tasks": tasks,
+            "config": to_dict(config),
+            "versions": versions(),
+            "env_steps": env_steps,
+            "updates": updates,
+            "agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
+            "optimizers": {k: _to_cpu(o.state_dict()) for k, o in agent.optimizers().items()},
+            "rng": _rng_state(np_rng),
+        }
+        if config.save_buffer:
+            payload["buffer"] = _to_cpu(buffer.state_dict())
+        save_checkpoint(run_dir / "checkpoints" / checkpoint_name(env_steps), payload)
+        for old in run_checkpoints(run_dir)[:-KEEP_CHECKPOINTS]:
+            old.unlink(missing_ok=True)
+
+    with _StopFlag() as stop:
+        while vstep < total_vsteps and stop.signum is None:
+            if vstep < config.exploration_steps:
+                actions = envs.action_space.sample()
+            else:
+                x = torch.as_tensor(obs, dtype=torch.float32, device=device)[:, None]
+                actions = agent.act(x)[:, 0].cpu().numpy()
+            next_obs, reward, terminated, truncated, info = envs.step(actions)
+            buffer.add(obs=obs, action=actions, reward=reward,
+                       next_obs=true_next_obs(next_obs, info), done=terminated)
+            stats.add_train_success(step_success(info, num_tasks), terminated | truncated)
+            obs = next_obs
+            vstep += 1
+            env_steps = vstep * num_tasks
+            if vstep >= config.exploration_steps:
+                scale = None
+                if fault is not None and env_steps >= fault.at_step:
+                    scale = torch.ones(num_tasks, device=device)
+                    scale[fault_index] = fault.scale
+                batch = buffer.sample(per_task_batch)
+                stats.add_update(agent.update(batch, loss_scale=scale))
+                updates += 1
+            bar.update(num_tasks)
+            if env_steps // config.eval_every > (env_steps - num_tasks) // config.eval_every \
+                    or vstep == total_vsteps:
+                success = evaluate(policy, eval_envs, config.eval_episodes,
+                                   EVAL_SEED_OFFSET + config.seed * 7919 + vstep)
+                elapsed = time.time() - start
+                row = stats.row(env_steps, updates, tasks, success, agent,
+                                (env_steps - timer_steps) / max(elapsed, 1e-9))
+                _check_finite(agent, env_steps, run_dir)
+                metrics.append(row)
+                checkpoint()
+                result.success, result.history = success, metrics.rows
+                last_success = float(success.mean())
+                bar.set_postfix_str(f"success={last_success:.2f}")
+        if stop.signum is not None:
+            _check_finite(agent, env_steps, run_dir)
+            checkpoint()
+            result.stopped_by_signal = stop.signum
+    bar.close()
+    envs.close()
+    eval_envs.close()
+    result.env_steps = env_steps
+    result.wall_time = time.time() - start
+    return result
+
+
+def _check_finite(agent: MultiTaskSAC, env_steps: int, run_dir: Path) -> None:
+    for name, p in agent.named_parameters():
+        if not bool(torch.isfinite(p).all()):
+            kept = run_checkpoints(run_dir)
+            last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
+            raise PacoError(f"training diverged at {env_steps} env steps: {name} has NaN/Inf{last}")
+
+
+def _to_cpu(obj: Any) -> Any:
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_to_cpu(v) for v in obj)
+    return obj
+
+
+class _StatsAccumulator:
+    """Running sums of update statistics kept on the device, read once per evaluation."""
+
+    def __init__(self, num_tasks: int, device: torch.device) -> None:
+        self.num_tasks = num_tasks
+        self.device = device
+        self._reset()
+
+    def _reset(self) -> None:
+        z = torch.zeros(self.num_tasks, device=self.device)
+        self.critic, self.actor, self.alpha, self.extreme = z.clone(), z.clone(), z.clone(), z.clone()
+        self.n = 0
+        self.episodes = np.zeros(self.num_tasks)
+        self.solved = np.zeros(self.num_tasks)
+        self._running = np.zeros(self.num_tasks, dtype=bool)
+
+    def add_update(self, s: dict[str, torch.Tensor]) -> None:
+        self.critic += torch.nan_to_num(s["critic_loss"], nan=0.0, posinf=0.0)
+        self.actor += torch.nan_to_num(s["actor_loss"], nan=0.0, posinf=0.0)
+        self.alpha += s["alpha"]
+        self.extreme += s["extreme"]
+        self.n += 1
+
+    def add_train_success(self, success: np.ndarray, ended: np.ndarray) -> None:
+        self._running |= success
+        self.solved += self._running & ended
+        self.episodes += ended
+        self._running &= ~ended
+
+    def row(self, env_steps: int, updates: int, tasks: list[str], success: np.ndarray,
+            agent: MultiTaskSAC, steps_per_s: float) -> dict[str, Any]:
+        n = max(self.n, 1)
+        critic, actor, alpha = (x.cpu().numpy() / n for x in (self.critic, self.actor, self.alpha))
+        extreme = self.extreme.cpu().numpy().astype(int)
+        total_extreme = agent.extreme_counts.cpu().numpy()
+        train_success = float(self.solved.sum() / max(self.episodes.sum(), 1))
+        row: dict[str, Any] = {
+            "env_steps": env_steps,
+            "updates": updates,
+            "mean_success": round(float(success.mean()), 6),
+        }
+        row |= {f"success_{t}": round(float(s), 6) for t, s in zip(tasks, success, strict=True)}
+        row |= {
+            "train_success": round(train_success, 6),
+            "critic_loss": float(critic.mean()),
+            "actor_loss": float(actor.mean()),
+            "alpha_mean": float(alpha.mean()),
+        }
+        row |= {f"alpha_{t}": float(a) for t, a in zip(tasks, alpha, strict=True)}
+        row |= {f"extreme_{t}": int(e) for t, e in zip(tasks, extreme, strict=True)}
+        row |= {"extreme_total": int(total_extreme.sum()), "steps_per_s": round(steps_per_s, 2)}
+        self._reset()
+        return row
