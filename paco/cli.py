@@ -95,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
             if e.name != module:
                 raise
             continue
-        mod.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+        if hasattr(mod, "add_arguments"):
+            mod.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
     return parser
 
 
@@ -160,8 +161,10 @@ def _parse_fault(text: str | None, tasks: list[str]):
 
 
 def run_train(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from paco.checkpoint import CONFIG_FILE, DEFAULT_ROOT
-    from paco.config import from_dict
+    from paco.config import from_dict, validate
     from paco.envs import task_list
     from paco.evaluate import format_table
     from paco.train import train
@@ -171,12 +174,13 @@ def run_train(args: argparse.Namespace) -> int:
         if not (run_dir / CONFIG_FILE).exists():
             raise PacoError(f"cannot resume: {run_dir} is not a paco run folder (no {CONFIG_FILE})")
         cfg = from_dict(json.loads((run_dir / CONFIG_FILE).read_text())["config"])
+        if args.steps is not None:  # train a finished run further
+            cfg = validate(replace(cfg, total_steps=args.steps))
     else:
         cfg = train_config_from_args(args)
         run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset, cfg)
     tasks = list(task_list(cfg.env))
     fault = _parse_fault(args.inject_fault, tasks)
-    print(f"run folder: {run_dir}", file=sys.stderr)
     result = train(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,
                    progress=not args.no_progress, fault=fault)
     if result.stopped_by_signal is not None:

@@ -177,25 +177,26 @@ def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def _apply(config: Any, overrides: dict[str, Any]) -> Any:
+def _apply(config: Any, overrides: dict[str, Any], prefix: str = "") -> Any:
     nested: dict[str, dict[str, Any]] = {}
     changes: dict[str, Any] = {}
     hints = typing.get_type_hints(type(config))
     names = {f.name for f in dataclasses.fields(config)}
     for key, value in overrides.items():
         head, _, rest = key.partition(".")
+        full = prefix + key
         if head not in names:
-            raise PacoError(f"unknown config key {key!r}; see `paco train --help` for the list")
+            raise PacoError(f"unknown config key {full!r}; see `paco train --help` for the list")
         if rest:
             if not dataclasses.is_dataclass(hints[head]):
-                raise PacoError(f"unknown config key {key!r}")
+                raise PacoError(f"unknown config key {full!r}")
             nested.setdefault(head, {})[rest] = value
         else:
             if dataclasses.is_dataclass(hints[head]):
-                raise PacoError(f"config key {key!r} is a section; set one of its fields")
-            changes[head] = _coerce(key, value, hints[head])
+                raise PacoError(f"config key {full!r} is a section; set one of its fields")
+            changes[head] = _coerce(full, value, hints[head])
     for head, sub in nested.items():
-        changes[head] = _apply(getattr(config, head), sub)
+        changes[head] = _apply(getattr(config, head), sub, f"{prefix}{head}.")
     return replace(config, **changes)
 
 
@@ -223,7 +224,7 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
             return float(value)
         return str(value).strip()
     except (TypeError, ValueError):
-        raise PacoError(f"bad value for {key}: {value!r} is not a {_type_name(tp)}") from None
+        raise PacoError(f"bad value for {key}: {value!r} is not of type {_type_name(tp)}") from None
 
 
 def validate(config: TrainConfig) -> TrainConfig:

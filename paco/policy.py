@@ -77,12 +77,9 @@ class Policy:
         t = self.task_index(task)
         w = self.agent.composition[t]
         x = torch.from_numpy(obs)
-        if deterministic:
-            action = self.agent.actor.deterministic(x, w)
-        else:
-            action = self.agent.actor.sample(x, w)[0]
+        actor = self.agent.actor
+        action = actor.deterministic(x, w) if deterministic else actor.sample(x, w)[0]
         out = action.numpy()
-        assert out.shape[-1] == ACTION_DIM
         return out[0] if single else out
 
 

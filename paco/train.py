@@ -15,7 +15,7 @@ import shutil
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -89,6 +89,7 @@ class RunResult:
     success: np.ndarray
     env_steps: int
     wall_time: float
+    agent: MultiTaskSAC | None = None
     stopped_by_signal: int | None = None
     history: list[dict[str, Any]] = field(default_factory=list)
 
@@ -189,6 +190,23 @@ def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
         raise PacoError(f"cannot create run folder {run_dir}: {e.strerror}") from None
 
 
+def write_run_config(run_dir: Path, config: TrainConfig, tasks: list[str], device: object) -> None:
+    """``config.json``: the full config, versions, Meta-World settings; resumes are appended."""
+    path = run_dir / CONFIG_FILE
+    now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    old = json.loads(path.read_text()) if path.exists() else {}
+    atomic_write_json(path, {
+        "config": to_dict(config),
+        "tasks": tasks,
+        "seed": config.seed,
+        "versions": versions(),
+        "metaworld": metaworld_settings(config.env),
+        "device": str(device),
+        "created": old.get("created", now),
+        "resumed": old.get("resumed", []) + ([now] if old else []),
+    })
+
+
 def _newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
     for path in reversed(run_checkpoints(run_dir)):
         try:
@@ -199,22 +217,36 @@ def _newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
 
 
 def train(
-    config: TrainConfig,
+    config: TrainConfig | None,
     run_dir: Path,
     *,
     resume: bool = False,
     overwrite: bool = False,
     progress: bool = True,
     fault: FaultInjection | None = None,
+    timings: dict[str, float] | None = None,
 ) -> RunResult:
-    """Train (or resume) a run and return its final per-task evaluation."""
+    """Train (or resume) a run and return its final per-task evaluation.
+
+    ``timings``, if given, receives the wall seconds spent in each phase of the loop (see
+    `PhaseClock`); left out, the loop is not instrumented.
+
+    On resume, ``config`` may be None (use the run's saved config) or the saved config with
+    a larger ``total_steps``, to train a finished run further.
+    """
     run_dir = Path(run_dir)
     prepare_run_dir(run_dir, resume, overwrite)
+    if progress:
+        print(f"run folder: {run_dir}", file=sys.stderr)
     ckpt = None
     if resume:
-        saved = json.loads((run_dir / CONFIG_FILE).read_text())
-        config = from_dict(saved["config"])
+        saved = from_dict(json.loads((run_dir / CONFIG_FILE).read_text())["config"])
+        if config is not None and replace(config, total_steps=0) != replace(saved, total_steps=0):
+            raise PacoError("a resumed run keeps its config; only --steps may change")
+        config = config or saved
         ckpt = _newest_valid_checkpoint(run_dir)
+    if config is None:
+        raise PacoError("train() needs a config for a new run")
     config = validate(config)
     tasks = list(task_list(config.env))
     num_tasks = len(tasks)
@@ -237,16 +269,7 @@ def train(
     elif resume:
         print(f"no valid checkpoint in {run_dir}; starting it from step 0", file=sys.stderr)
         metrics.load(0)
-    if not resume or ckpt is None:
-        atomic_write_json(run_dir / CONFIG_FILE, {
-            "config": to_dict(config),
-            "tasks": tasks,
-            "seed": config.seed,
-            "versions": versions(),
-            "metaworld": metaworld_settings(config.env),
-            "device": str(device),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        })
+    write_run_config(run_dir, config, tasks, device)
     agent.to(device)
     if ckpt is not None:  # optimiser state follows the parameters to the device
         agent.make_optimizers()
@@ -292,17 +315,20 @@ def train(
         for old in run_checkpoints(run_dir)[:-KEEP_CHECKPOINTS]:
             old.unlink(missing_ok=True)
 
+    clock = PhaseClock(timings, device)
     with _StopFlag() as stop:
         while vstep < total_vsteps and stop.signum is None:
             if vstep < config.exploration_steps:
                 actions = envs.action_space.sample()
             else:
-                x = torch.as_tensor(obs, dtype=torch.float32, device=device)[:, None]
-                actions = agent.act(x)[:, 0].cpu().numpy()
+                actions = collect_actions(agent, obs, device)
+            clock.mark("act")
             next_obs, reward, terminated, truncated, info = envs.step(actions)
+            clock.mark("env")
             buffer.add(obs=obs, action=actions, reward=reward,
                        next_obs=true_next_obs(next_obs, info), done=terminated)
             stats.add_train_success(step_success(info, num_tasks), terminated | truncated)
+            clock.mark("store")
             obs = next_obs
             vstep += 1
             env_steps = vstep * num_tasks
@@ -312,11 +338,14 @@ def train(
                     scale = torch.ones(num_tasks, device=device)
                     scale[fault_index] = fault.scale
                 batch = buffer.sample(per_task_batch)
+                clock.mark("sample")
                 stats.add_update(agent.update(batch, loss_scale=scale))
                 updates += 1
+                clock.mark("update")
             bar.update(num_tasks)
             if env_steps // config.eval_every > (env_steps - num_tasks) // config.eval_every \
                     or vstep == total_vsteps:
+                clock.mark("other")
                 success = evaluate(policy, eval_envs, config.eval_episodes,
                                    EVAL_SEED_OFFSET + config.seed * 7919 + vstep)
                 elapsed = time.time() - start
@@ -328,6 +357,8 @@ def train(
                 result.success, result.history = success, metrics.rows
                 last_success = float(success.mean())
                 bar.set_postfix_str(f"success={last_success:.2f}")
+                clock.mark("eval")
+            clock.mark("other")
         if stop.signum is not None:
             _check_finite(agent, env_steps, run_dir)
             checkpoint()
@@ -336,8 +367,37 @@ def train(
     envs.close()
     eval_envs.close()
     result.env_steps = env_steps
+    result.agent = agent
     result.wall_time = time.time() - start
     return result
+
+
+def collect_actions(agent: MultiTaskSAC, obs: np.ndarray, device: torch.device) -> np.ndarray:
+    """The actor's exploration actions ``(T, A)`` for one vector-env observation ``(T, obs)``."""
+    x = torch.as_tensor(obs, dtype=torch.float32, device=device)[:, None]
+    return agent.act(x)[:, 0].cpu().numpy()
+
+
+class PhaseClock:
+    """Adds the wall time since the previous mark to ``timings[name]``; a no-op without a dict.
+
+    On CUDA it synchronises at each mark, so queued kernels count in the phase that queued
+    them; that costs speed, which is why it only runs when timings are asked for.
+    """
+
+    def __init__(self, timings: dict[str, float] | None, device: torch.device) -> None:
+        self.timings = timings
+        self.sync = timings is not None and device.type == "cuda"
+        self.last = time.perf_counter()
+
+    def mark(self, name: str) -> None:
+        if self.timings is None:
+            return
+        if self.sync:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + now - self.last
+        self.last = now
 
 
 def _check_finite(agent: MultiTaskSAC, env_steps: int, run_dir: Path) -> None:

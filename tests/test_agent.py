@@ -1,0 +1,174 @@
+"""The PaCo update: per-task masking of extreme losses, w resets, variants, SAC pieces."""
+
+import math
+
+import pytest
+import torch
+
+from paco.agent import MultiTaskSAC
+from paco.buffer import TaskReplayBuffer
+from paco.config import AgentConfig
+
+T, K, B = 3, 4, 16
+
+
+def make_agent(variant: str = "paco", seed: int = 0) -> MultiTaskSAC:
+    torch.manual_seed(seed)
+    cfg = AgentConfig(variant=variant, num_groups=K, hidden=(16, 16), batch_size=T * B)
+    return MultiTaskSAC(cfg, T, obs_dim=39, action_dim=4)
+
+
+def make_batch(seed: int = 1) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "obs": torch.randn(T, B, 39, generator=g),
+        "action": torch.rand(T, B, 4, generator=g) * 2 - 1,
+        "reward": torch.rand(T, B, generator=g),
+        "next_obs": torch.randn(T, B, 39, generator=g),
+        "done": torch.zeros(T, B),
+    }
+
+
+def huge_loss_on(task: int) -> torch.Tensor:
+    scale = torch.ones(T)
+    scale[task] = 1e12
+    return scale
+
+
+def test_shapes_and_stats():
+    agent = make_agent()
+    assert agent.composition.shape == (T, K) and agent.log_alpha.shape == (T,)
+    assert agent.act(torch.randn(T, 5, 39)).shape == (T, 5, 4)
+    a = agent.act(torch.randn(T, 5, 39), deterministic=True)
+    assert a.abs().max() <= 1
+    stats = agent.update(make_batch())
+    assert set(stats) == {"critic_loss", "actor_loss", "alpha", "extreme"}
+    assert stats["critic_loss"].shape == (T,) and not stats["extreme"].any()
+    torch.testing.assert_close(stats["alpha"], torch.ones(T))  # init_alpha = 1
+    assert agent.target_entropy == -4.0
+
+
+def test_log_prob_matches_torch_distributions():
+    agent = make_agent().double()
+    obs, w = 0.1 * torch.randn(T, 7, 39, dtype=torch.double), agent.composition
+    torch.manual_seed(3)
+    action, log_prob = agent.actor.sample(obs, w)
+    mean, log_std = agent.actor(obs, w)
+    torch.manual_seed(3)
+    u = mean + log_std.exp() * torch.randn_like(mean)
+    base = torch.distributions.Normal(mean, log_std.exp())
+    expected = (base.log_prob(u) - torch.log(1 - torch.tanh(u).pow(2))).sum(-1)
+    torch.testing.assert_close(action, torch.tanh(u))
+    torch.testing.assert_close(log_prob, expected)
+
+
+@pytest.mark.parametrize("variant", ["paco", "maskout"])
+def test_extreme_task_gets_exactly_zero_gradient(variant):
+    agent = make_agent(variant)
+    w_before = agent.composition.detach().clone()
+    stats = agent.update(make_batch(), loss_scale=huge_loss_on(1))
+    assert stats["extreme"].tolist() == [False, True, False]
+    assert agent.extreme_counts.tolist() == [0, 1, 0]
+    grad = agent.composition.grad
+    assert torch.equal(grad[1], torch.zeros(K))
+    assert grad[0].abs().sum() > 0 and grad[2].abs().sum() > 0
+    if variant == "maskout":  # masked, not reset; zero grad on a fresh Adam moves nothing
+        assert torch.equal(agent.composition[1].detach(), w_before[1])
+
+
+def test_masked_task_data_has_no_influence_on_any_gradient():
+    """With task 1 masked, replacing its data changes no gradient anywhere."""
+    grads = []
+    for data_seed in (1, 2):
+        agent = make_agent("maskout")
+        batch = make_batch()
+        other = make_batch(seed=data_seed)
+        for key in batch:
+            batch[key][1] = other[key][1]
+        torch.manual_seed(5)
+        agent.update(batch, loss_scale=huge_loss_on(1))
+        grads.append([p.grad.clone() for p in agent.parameters() if p.grad is not None])
+    assert len(grads[0]) == len(grads[1]) > 0
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-7, rtol=1e-6)
+
+
+def test_vanilla_does_not_mask():
+    agent = make_agent("vanilla")
+    stats = agent.update(make_batch(), loss_scale=huge_loss_on(1))
+    assert stats["extreme"][1]
+    assert agent.composition.grad[1].abs().sum() > 0
+
+
+def test_reset_is_a_convex_combination_of_healthy_tasks():
+    agent = make_agent("paco")
+    agent.update(make_batch(), loss_scale=huge_loss_on(1))
+    w = agent.composition.detach().double()
+    healthy = w[[0, 2]]
+    coef = torch.linalg.lstsq(healthy.T, w[1][:, None]).solution.squeeze(1)
+    torch.testing.assert_close(coef @ healthy, w[1], atol=1e-5, rtol=1e-5)
+    assert (coef >= -1e-6).all() and math.isclose(float(coef.sum()), 1.0, abs_tol=1e-5)
+    state = agent.composition_opt.state[agent.composition]
+    assert torch.equal(state["exp_avg"][1], torch.zeros(K))
+
+
+def test_reset_with_no_healthy_task_leaves_w():
+    agent = make_agent("paco")
+    w = agent.composition.detach().clone()
+    agent.reset_extreme_tasks(torch.ones(T, dtype=torch.bool))
+    assert torch.equal(agent.composition.detach(), w)
+
+
+def test_nan_loss_counts_as_extreme_and_stays_out_of_parameters():
+    agent = make_agent("paco")
+    batch = make_batch()
+    batch["reward"][2, 0] = float("nan")
+    stats = agent.update(batch)
+    assert stats["extreme"].tolist() == [False, False, True]
+    assert all(torch.isfinite(p).all() for p in agent.parameters())
+
+
+def test_mtsac_uses_fixed_onehot_table():
+    agent = make_agent("mtsac")
+    assert torch.equal(agent.composition, torch.eye(T))
+    assert "composition" not in agent.optimizers()
+    agent.update(make_batch())
+    assert torch.equal(agent.composition, torch.eye(T))
+
+
+def test_target_critic_moves_by_tau():
+    agent = make_agent()
+    before = [p.clone() for p in agent.critic_target.parameters()]
+    agent.update(make_batch())
+    tau = agent.cfg.tau
+    for b, t, s in zip(before, agent.critic_target.parameters(), agent.critic.parameters(),
+                       strict=True):
+        torch.testing.assert_close(t, b + tau * (s.detach() - b))
+
+
+def test_learning_reduces_critic_loss_on_a_fixed_batch():
+    agent = make_agent()
+    batch = make_batch()
+    first = agent.update(batch)["critic_loss"].mean()
+    for _ in range(60):
+        last = agent.update(batch)["critic_loss"].mean()
+    assert last < first
+
+
+def test_buffer_samples_balanced_and_grouped_by_task():
+    buf = TaskReplayBuffer(T, capacity_per_task=10, obs_dim=39, action_dim=4)
+    for step in range(13):  # wraps around
+        obs = torch.zeros(T, 39)
+        obs[:, 0] = torch.arange(T)
+        obs[:, 1] = step
+        buf.add(obs=obs, action=torch.zeros(T, 4), reward=torch.arange(T).float(),
+                next_obs=obs, done=torch.zeros(T))
+    assert buf.size == 10 and buf.pos == 3
+    batch = buf.sample(50)
+    assert batch["obs"].shape == (T, 50, 39) and batch["reward"].shape == (T, 50)
+    for t in range(T):
+        assert (batch["obs"][t, :, 0] == t).all() and (batch["reward"][t] == t).all()
+    assert batch["obs"][..., 1].min() >= 3  # the 3 oldest steps were overwritten
+    restored = TaskReplayBuffer(T, 10, 39, 4)
+    restored.load_state_dict(buf.state_dict())
+    assert torch.equal(restored.data["obs"], buf.data["obs"]) and restored.pos == 3

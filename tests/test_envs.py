@@ -1,0 +1,66 @@
+"""Meta-World settings: goal settings, success counting, task lists (real environments)."""
+
+import numpy as np
+import pytest
+
+from paco.config import EnvConfig
+from paco.envs import BENCHMARKS, make_vector_env, resolve_task, short_name, step_success, task_list
+from paco.errors import PacoError
+from paco.evaluate import evaluate
+
+
+def goals_over_episodes(goals: str, episodes: int = 4) -> list[np.ndarray]:
+    env_cfg = EnvConfig(tasks=("reach-v3",), goals=goals, episode_length=5)
+    envs = make_vector_env(["reach-v3"], env_cfg, seed=0)
+    seen = []
+    obs, _ = envs.reset(seed=1)
+    for _ in range(episodes):
+        seen.append(obs[0, -3:].copy())  # the goal position, observable in MT benchmarks
+        for _ in range(5):
+            obs, *_ = envs.step(np.zeros((1, 4)))
+    envs.close()
+    return seen
+
+
+def test_fixed_goals_stay_and_random_goals_change():
+    fixed = goals_over_episodes("fixed")
+    assert all(np.array_equal(g, fixed[0]) for g in fixed)
+    rand = goals_over_episodes("random")
+    assert len({tuple(g) for g in rand}) > 1
+
+
+def test_episode_length_and_success_from_final_info():
+    env_cfg = EnvConfig(tasks=("reach-v3", "push-v3"), episode_length=7)
+    envs = make_vector_env(["reach-v3", "push-v3"], env_cfg, seed=0)
+    envs.reset(seed=0)
+    for step in range(7):
+        _, _, term, trunc, info = envs.step(np.zeros((2, 4)))
+    assert trunc.all() and not term.any() and step == 6
+    assert "final_info" in info  # the last step's info moved there on autoreset
+    envs.close()
+    info = {"success": np.array([0.0, 1.0, 0.0]), "_success": np.array([True, True, False]),
+            "final_info": {"success": np.array([1.0, 0.0, 1.0]),
+                           "_success": np.array([True, False, False])}}
+    assert step_success(info, 3).tolist() == [True, True, False]
+
+
+def test_evaluate_counts_success_at_any_step():
+    env_cfg = EnvConfig(tasks=("reach-v3",), episode_length=150)
+    envs = make_vector_env(["reach-v3"], env_cfg, seed=0)
+
+    def towards_goal(obs):  # a scripted reacher: hand xyz is first in obs, goal xyz last
+        move = np.clip((obs[:, -3:] - obs[:, :3]) * 30, -1, 1)
+        return np.concatenate([move, np.zeros((len(obs), 1))], axis=1).astype(np.float32)
+
+    assert evaluate(towards_goal, envs, episodes=2, seed=0).tolist() == [1.0]
+    assert evaluate(lambda o: np.zeros((1, 4), np.float32), envs, 2, seed=0).tolist() == [0.0]
+    envs.close()
+
+
+def test_task_lists_and_names():
+    assert len(BENCHMARKS["mt10"]) == 10 and len(BENCHMARKS["mt50"]) == 50
+    assert task_list(EnvConfig()) == BENCHMARKS["mt10"]
+    assert task_list(EnvConfig(tasks=("door-open-v2",))) == ("door-open-v3",)
+    assert short_name("drawer-open-v3") == "drawer-open"
+    with pytest.raises(PacoError, match="did you mean reach-v3"):
+        resolve_task("raech-v3")

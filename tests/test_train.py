@@ -1,0 +1,117 @@
+"""Real short runs through `paco train`: run folder, checkpoints, paco.load, resume."""
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+import paco
+from paco.checkpoint import read_checkpoint, run_checkpoints
+from paco.config import preset
+from paco.train import train
+
+
+def read_metrics(run_dir):
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_smoke_run_writes_a_complete_run_folder(smoke_run):
+    run = smoke_run.run_dir
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["tasks"] == ["reach-v3", "push-v3"] and saved["seed"] == 0
+    assert set(saved["versions"]) >= {"paco", "torch", "metaworld", "mujoco"}
+    assert saved["metaworld"]["reward_function_version"] == "v2"
+    assert saved["metaworld"]["max_episode_steps"] == 50
+    assert saved["config"]["agent"]["variant"] == "paco"
+    rows = read_metrics(run)
+    assert [int(r["env_steps"]) for r in rows] == [200, 400]
+    for col in ("mean_success", "success_reach-v3", "success_push-v3", "critic_loss",
+                "alpha_reach-v3", "extreme_push-v3", "steps_per_s"):
+        assert col in rows[0]
+    for r in rows:
+        s = [float(r["success_reach-v3"]), float(r["success_push-v3"])]
+        assert all(0 <= x <= 1 for x in s)
+        assert float(r["mean_success"]) == pytest.approx(np.mean(s))
+    ckpt = read_checkpoint(run_checkpoints(run)[-1])
+    assert ckpt["env_steps"] == 400 and ckpt["tasks"] == ["reach-v3", "push-v3"]
+    assert {"agent", "optimizers", "rng", "config", "versions", "updates"} <= set(ckpt)
+    assert set(ckpt["optimizers"]) == {"actor", "critic", "alpha", "composition"}
+
+
+def test_load_reproduces_the_trained_policy(smoke_run):
+    policy = paco.load(smoke_run.run_dir)
+    agent = smoke_run.agent
+    assert policy.tasks == ["reach-v3", "push-v3"] and policy.num_groups == 2
+    assert torch.equal(policy.composition, agent.composition.detach())
+    obs = np.random.default_rng(0).normal(size=(8, 39)).astype(np.float32)
+    for t, task in enumerate(policy.tasks):
+        expected = agent.actor.deterministic(torch.from_numpy(obs), agent.composition[t])
+        np.testing.assert_array_equal(policy.act(obs, task), expected.detach().numpy())
+    assert policy.act(obs[0], "push-v2").shape == (4,)  # alias, single observation
+    with pytest.raises(paco.errors.PacoError, match="shape"):
+        policy.act(obs[:, :10], 0)
+    with pytest.raises(paco.errors.PacoError, match="not in this checkpoint"):
+        policy.act(obs, "drawer-open-v3")
+
+
+def test_seeds_make_runs_repeatable(tmp_path, smoke_run):
+    again = train(preset("smoke"), tmp_path / "again", progress=False)
+    a, b = read_metrics(smoke_run.run_dir), read_metrics(again.run_dir)
+    for col in ("mean_success", "critic_loss", "actor_loss", "alpha_mean"):
+        assert [r[col] for r in a] == [r[col] for r in b]
+    assert torch.equal(again.agent.composition, smoke_run.agent.composition)
+
+
+def test_interrupted_run_resumes_without_lost_or_duplicated_rows(tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "paco.cli", "train", "--preset", "smoke", "--steps", "3000",
+           "--eval-every", "200", "--run-dir", str(run), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(run_checkpoints(run)) < 2:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err.decode()
+    stopped = read_checkpoint(run_checkpoints(run)[-1])["env_steps"]
+    assert 0 < stopped < 3000
+    assert "--resume" in err.decode()
+    resumed = subprocess.run([sys.executable, "-m", "paco.cli", "train", "--resume", str(run),
+                              "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    steps = [int(r["env_steps"]) for r in read_metrics(run)]
+    assert steps == list(range(200, 3001, 200))
+    assert read_checkpoint(run_checkpoints(run)[-1])["env_steps"] == 3000
+    assert len(json.loads((run / "config.json").read_text())["resumed"]) == 1
+
+
+def test_finished_run_can_be_trained_further(tmp_path, smoke_run):
+    cfg = preset("smoke")
+    run = tmp_path / "longer"
+    train(cfg, run, progress=False)
+    from dataclasses import replace
+
+    result = train(replace(cfg, total_steps=600), run, resume=True, progress=False)
+    assert result.env_steps == 600
+    assert [int(r["env_steps"]) for r in read_metrics(run)] == [200, 400, 600]
+
+
+@pytest.mark.parametrize("variant", ["maskout", "vanilla", "mtsac"])
+def test_every_variant_trains(tmp_path, variant):
+    from dataclasses import replace
+
+    cfg = preset("smoke")
+    cfg = replace(cfg, total_steps=200, agent=replace(cfg.agent, variant=variant))
+    result = train(cfg, tmp_path / variant, progress=False)
+    assert result.env_steps == 200
+    policy = paco.load(tmp_path / variant)
+    assert policy.act(np.zeros((3, 39)), "reach-v3").shape == (3, 4)
+    if variant == "mtsac":
+        assert torch.equal(policy.composition, torch.eye(2))
