@@ -28,12 +28,19 @@ CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see the old file or the new, never a part."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -50,7 +57,7 @@ def atomic_write_json(path: Path, obj: Any) -> None:
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """Write a checkpoint atomically. Refuses tensors holding NaN or Inf."""
-    bad = _first_non_finite(payload)
+    bad = first_non_finite(payload)
     if bad:
         raise PacoError(f"refusing to write checkpoint {path}: {bad} is NaN or Inf")
     buf = io.BytesIO()
@@ -115,7 +122,8 @@ def latest_run(root: Path = DEFAULT_ROOT) -> Path:
     return max(set(runs), key=lambda r: run_checkpoints(r)[-1].stat().st_mtime)
 
 
-def _first_non_finite(obj: Any, where: str = "payload") -> str | None:
+def first_non_finite(obj: Any, where: str = "payload") -> str | None:
+    """The dotted path of the first float tensor in ``obj`` holding NaN or Inf, else None."""
     if isinstance(obj, torch.Tensor):
         if obj.is_floating_point() and not bool(torch.isfinite(obj).all()):
             return where
@@ -127,7 +135,7 @@ def _first_non_finite(obj: Any, where: str = "payload") -> str | None:
     else:
         return None
     for k, v in items:
-        found = _first_non_finite(v, f"{where}.{k}")
+        found = first_non_finite(v, f"{where}.{k}")
         if found:
             return found
     return None

@@ -155,6 +155,8 @@ def _parse_fault(text: str | None, tasks: list[str]):
         fault = FaultInjection(resolve_task(task), int(step), float(scale))
     except ValueError:
         raise PacoError(f"--inject-fault expects TASK@STEP:SCALE, got {text!r}") from None
+    if not 0 < fault.scale <= 1e38 or fault.at_step < 0:
+        raise PacoError("--inject-fault needs STEP >= 0 and 0 < SCALE <= 1e38")
     if fault.task not in tasks:
         raise PacoError(f"--inject-fault task {fault.task} is not one of the run's tasks")
     return fault

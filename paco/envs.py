@@ -8,6 +8,7 @@ one transition per task and tensors stay batched by task. Each sub-environment i
 from __future__ import annotations
 
 import difflib
+import json
 import sys
 from collections.abc import Sequence
 from functools import partial
@@ -108,6 +109,28 @@ def metaworld_settings(env: EnvConfig) -> dict[str, object]:
         "terminate_on_success": False,
         "vector_strategy": env.vector_strategy,
     }
+
+
+def env_rng_state(envs: gym.vector.VectorEnv) -> str:
+    """The random state of every sub-env (goal sampler and env RNGs) as JSON.
+
+    Only RNG states are kept, never Meta-World's pickled task data, so restoring one
+    from a checkpoint cannot run code.
+    """
+    states = []
+    for env_id, ckpt in envs.call("get_checkpoint"):
+        keep = {k: ckpt[k] for k in ("rng_state", "env_rng_state", "sample_tasks_on_reset")}
+        states.append([env_id, keep])
+    return json.dumps(states)
+
+
+def restore_env_rng_state(envs: gym.vector.VectorEnv, saved: str) -> None:
+    """Put back the RNG states from `env_rng_state` into freshly made envs of the same tasks."""
+    wanted = dict((env_id, state) for env_id, state in json.loads(saved))
+    merged = []
+    for env_id, ckpt in envs.call("get_checkpoint"):
+        merged.append((env_id, ckpt | wanted[env_id]))
+    envs.call("load_checkpoint", merged)
 
 
 def step_success(info: dict, num_envs: int) -> np.ndarray:

@@ -32,6 +32,7 @@ from paco.checkpoint import (
     atomic_write_bytes,
     atomic_write_json,
     checkpoint_name,
+    first_non_finite,
     read_checkpoint,
     run_checkpoints,
     save_checkpoint,
@@ -40,8 +41,10 @@ from paco.config import TrainConfig, from_dict, to_dict, validate
 from paco.envs import (
     ACTION_DIM,
     OBS_DIM,
+    env_rng_state,
     make_vector_env,
     metaworld_settings,
+    restore_env_rng_state,
     step_success,
     task_list,
     true_next_obs,
@@ -283,8 +286,13 @@ def train(
     vstep = env_steps // num_tasks
     fault_index = tasks.index(fault.task) if fault else None
 
-    obs, _ = envs.reset(seed=[config.seed * 7919 + vstep + i for i in range(num_tasks)])
-    envs.action_space.seed(int(np_rng.integers(2**31)))
+    if ckpt is not None and "env_rng" in ckpt:
+        # The checkpoint fell on an episode boundary: redo the same reset, exactly.
+        restore_env_rng_state(envs, ckpt["env_rng"])
+        obs, _ = envs.reset()
+    else:  # a fresh run, or a stop mid-episode: start new, seeded episodes
+        obs, _ = envs.reset(seed=[config.seed * 7919 + vstep + i for i in range(num_tasks)])
+    pre_reset_env_rng: str | None = None
     stats = _StatsAccumulator(num_tasks, device)
     last_success = float(metrics.rows[-1]["mean_success"]) if metrics.rows else float("nan")
     bar = tqdm(total=total_vsteps * num_tasks, initial=env_steps, unit="step", unit_scale=True,
@@ -311,6 +319,13 @@ def train(
         }
         if config.save_buffer:
             payload["buffer"] = _to_cpu(buffer.state_dict())
+        if vstep % config.env.episode_length == 0 and pre_reset_env_rng is not None:
+            payload["env_rng"] = pre_reset_env_rng
+        bad = first_non_finite(payload)
+        if bad:
+            kept = run_checkpoints(run_dir)
+            last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
+            raise PacoError(f"training diverged at {env_steps} env steps: {bad} is NaN or Inf{last}")
         save_checkpoint(run_dir / "checkpoints" / checkpoint_name(env_steps), payload)
         for old in run_checkpoints(run_dir)[:-KEEP_CHECKPOINTS]:
             old.unlink(missing_ok=True)
@@ -318,8 +333,10 @@ def train(
     clock = PhaseClock(timings, device)
     with _StopFlag() as stop:
         while vstep < total_vsteps and stop.signum is None:
+            if (vstep + 1) % config.env.episode_length == 0:
+                pre_reset_env_rng = env_rng_state(envs)  # this step ends every episode
             if vstep < config.exploration_steps:
-                actions = envs.action_space.sample()
+                actions = np_rng.uniform(-1.0, 1.0, (num_tasks, ACTION_DIM)).astype(np.float32)
             else:
                 actions = collect_actions(agent, obs, device)
             clock.mark("act")
@@ -351,8 +368,8 @@ def train(
                 elapsed = time.time() - start
                 row = stats.row(env_steps, updates, tasks, success, agent,
                                 (env_steps - timer_steps) / max(elapsed, 1e-9))
-                _check_finite(agent, env_steps, run_dir)
                 metrics.append(row)
+                _log_extremes(run_dir, row, tasks, config.agent.variant)
                 checkpoint()
                 result.success, result.history = success, metrics.rows
                 last_success = float(success.mean())
@@ -360,7 +377,6 @@ def train(
                 clock.mark("eval")
             clock.mark("other")
         if stop.signum is not None:
-            _check_finite(agent, env_steps, run_dir)
             checkpoint()
             result.stopped_by_signal = stop.signum
     bar.close()
@@ -400,12 +416,19 @@ class PhaseClock:
         self.last = now
 
 
-def _check_finite(agent: MultiTaskSAC, env_steps: int, run_dir: Path) -> None:
-    for name, p in agent.named_parameters():
-        if not bool(torch.isfinite(p).all()):
-            kept = run_checkpoints(run_dir)
-            last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
-            raise PacoError(f"training diverged at {env_steps} env steps: {name} has NaN/Inf{last}")
+def _log_extremes(run_dir: Path, row: dict[str, Any], tasks: list[str], variant: str) -> None:
+    """Say which tasks' losses passed ε since the last evaluation, on stderr and in events.log."""
+    action = {"paco": "masked, w reset", "maskout": "masked"}.get(variant, "not masked")
+    lines = [
+        f"env step {row['env_steps']}: {task} loss exceeded the extreme-loss threshold in "
+        f"{row[f'extreme_{task}']} updates since the last evaluation ({action})"
+        for task in tasks if row[f"extreme_{task}"]
+    ]
+    if lines:
+        with open(run_dir / "events.log", "a") as f:
+            f.write("".join(line + "\n" for line in lines))
+        for line in lines:
+            tqdm.write(line, file=sys.stderr)
 
 
 def _to_cpu(obj: Any) -> Any:

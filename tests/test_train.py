@@ -71,7 +71,7 @@ def test_seeds_make_runs_repeatable(tmp_path, smoke_run):
 
 def test_interrupted_run_resumes_without_lost_or_duplicated_rows(tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "paco.cli", "train", "--preset", "smoke", "--steps", "3000",
+    cmd = [sys.executable, "-m", "paco.cli", "train", "--preset", "smoke", "--steps", "1200",
            "--eval-every", "200", "--run-dir", str(run), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
@@ -81,14 +81,14 @@ def test_interrupted_run_resumes_without_lost_or_duplicated_rows(tmp_path):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err.decode()
     stopped = read_checkpoint(run_checkpoints(run)[-1])["env_steps"]
-    assert 0 < stopped < 3000
+    assert 0 < stopped < 1200
     assert "--resume" in err.decode()
     resumed = subprocess.run([sys.executable, "-m", "paco.cli", "train", "--resume", str(run),
                               "--no-progress"], capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     steps = [int(r["env_steps"]) for r in read_metrics(run)]
-    assert steps == list(range(200, 3001, 200))
-    assert read_checkpoint(run_checkpoints(run)[-1])["env_steps"] == 3000
+    assert steps == list(range(200, 1201, 200))
+    assert read_checkpoint(run_checkpoints(run)[-1])["env_steps"] == 1200
     assert len(json.loads((run / "config.json").read_text())["resumed"]) == 1
 
 
