@@ -10,7 +10,9 @@ import importlib
 import json
 import sys
 import time
+from collections.abc import Collection
 from pathlib import Path
+from typing import Any
 
 from paco.errors import PacoError
 
@@ -49,28 +51,44 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
             f"config keys for --set and --config (name, type, default in the paper preset):\n{rows}"
         ),
     )
-    p.add_argument("--preset", default="paper", help="named configuration (default: paper)")
-    p.add_argument("--config", type=Path, help="TOML file with [env] and [agent] tables")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one config key, e.g. --set agent.num_groups=3 (repeatable)")
-    p.add_argument("--benchmark", choices=["mt10", "mt50"])
-    p.add_argument("--tasks", help="comma-separated Meta-World tasks (instead of --benchmark)")
-    p.add_argument("--goals", choices=["random", "fixed"])
-    p.add_argument("--variant", choices=["paco", "maskout", "vanilla", "mtsac"])
-    p.add_argument("--steps", type=int, help="total env steps over all tasks")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--device", help="auto, cpu or cuda")
-    p.add_argument("--episode-length", type=int)
-    p.add_argument("--eval-every", type=int, help="env steps between evaluations")
-    p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
-    p.add_argument("--save-buffer", action="store_true",
-                   help="store the replay buffer in checkpoints (exact resume, larger files)")
-    p.add_argument("--run-dir", type=Path, help="run folder (default: checkpoints/<run name>)")
-    p.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue a stopped run")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --run-dir")
-    p.add_argument("--inject-fault", metavar="TASK@STEP:SCALE",
-                   help="multiply TASK's critic loss by SCALE from env step STEP on (stability tests)")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_train_options(p)
+
+
+def add_train_options(p: argparse._ActionsContainer, *,
+                      skip: Collection[str] = ()) -> list[argparse.Action]:
+    """Add ``paco train``'s options to ``p``, all but the dests in ``skip``; return them.
+
+    ``paco sweep`` adds them to its own parser and passes them on to every trial.
+    """
+    added: list[argparse.Action] = []
+
+    def add(*flags: str, **kwargs: Any) -> None:
+        if flags[0].lstrip("-").replace("-", "_") not in skip:
+            added.append(p.add_argument(*flags, **kwargs))
+
+    add("--preset", default="paper", help="named configuration (default: paper)")
+    add("--config", type=Path, help="TOML file with [env] and [agent] tables")
+    add("--set", action="append", default=[], metavar="KEY=VALUE",
+        help="override one config key, e.g. --set agent.num_groups=3 (repeatable)")
+    add("--benchmark", choices=["mt10", "mt50"])
+    add("--tasks", help="comma-separated Meta-World tasks (instead of --benchmark)")
+    add("--goals", choices=["random", "fixed"])
+    add("--variant", choices=["paco", "maskout", "vanilla", "mtsac"])
+    add("--steps", type=int, help="total env steps over all tasks")
+    add("--seed", type=int)
+    add("--device", help="auto, cpu or cuda")
+    add("--episode-length", type=int)
+    add("--eval-every", type=int, help="env steps between evaluations")
+    add("--eval-episodes", type=int, help="evaluation episodes per task")
+    add("--save-buffer", action="store_true",
+        help="store the replay buffer in checkpoints (exact resume, larger files)")
+    add("--run-dir", type=Path, help="run folder (default: checkpoints/<run name>)")
+    add("--resume", type=Path, metavar="RUN_DIR", help="continue a stopped run")
+    add("--overwrite", action="store_true", help="replace an existing --run-dir")
+    add("--inject-fault", metavar="TASK@STEP:SCALE",
+        help="multiply TASK's critic loss by SCALE from env step STEP on (stability tests)")
+    add("--no-progress", action="store_true", help="hide the progress bar")
+    return added
 
 
 def _eval_parser(sub: argparse._SubParsersAction) -> None:
@@ -143,7 +161,7 @@ def train_config_from_args(args: argparse.Namespace):
     return cfg
 
 
-def _parse_fault(text: str | None, tasks: list[str]):
+def parse_fault(text: str | None, tasks: list[str]):
     if text is None:
         return None
     from paco.envs import resolve_task
@@ -182,7 +200,7 @@ def run_train(args: argparse.Namespace) -> int:
         cfg = train_config_from_args(args)
         run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset, cfg)
     tasks = list(task_list(cfg.env))
-    fault = _parse_fault(args.inject_fault, tasks)
+    fault = parse_fault(args.inject_fault, tasks)
     result = train(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,
                    progress=not args.no_progress, fault=fault)
     if result.stopped_by_signal is not None:
