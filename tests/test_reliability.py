@@ -162,3 +162,20 @@ def test_injected_explosion_stops_vanilla_with_a_clear_message(tmp_path):
         train(cfg, run, progress=False, fault=FaultInjection("push-v3", 300, 1e30))
     kept = run_checkpoints(run)
     assert [read_checkpoint(p)["env_steps"] for p in kept] == [200]  # the last good one
+
+
+def test_second_ctrl_c_exits_at_once(capsys):
+    """The first SIGINT asks for a checkpoint; a second one, before the stop, exits at once.
+
+    Driven through the real handler: two SIGINTs sent to a child within microseconds
+    coalesce into one in the kernel, so a subprocess test could not tell them apart.
+    """
+    from paco.train import _StopFlag
+
+    with _StopFlag() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.signum == signal.SIGINT
+        with pytest.raises(SystemExit) as exc:
+            os.kill(os.getpid(), signal.SIGINT)
+    assert exc.value.code == 130
+    assert "interrupted again" in capsys.readouterr().err
