@@ -33,9 +33,9 @@ def test_episode_length_and_success_from_final_info():
     env_cfg = EnvConfig(tasks=("reach-v3", "push-v3"), episode_length=7)
     envs = make_vector_env(["reach-v3", "push-v3"], env_cfg, seed=0)
     envs.reset(seed=0)
-    for step in range(7):
+    for _ in range(7):
         _, _, term, trunc, info = envs.step(np.zeros((2, 4)))
-    assert trunc.all() and not term.any() and step == 6
+    assert trunc.all() and not term.any()
     assert "final_info" in info  # the last step's info moved there on autoreset
     envs.close()
     info = {"success": np.array([0.0, 1.0, 0.0]), "_success": np.array([True, True, False]),

@@ -1,0 +1,270 @@
+"""``paco analyze``: pick views, find their inputs, write figures and tables, print the paths.
+
+Parsing stays cheap (no matplotlib, pandas or torch here at import time), because ``paco``
+builds every subcommand's parser on each call. Every view is one module of ``analysis`` with
+a ``write(..., out) -> list[Path]``; this module only plans which to run, on what, and where.
+A new view is a new module, its flag in `add_arguments` and one branch in `_Planner.plan`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from paco.errors import PacoError
+
+if TYPE_CHECKING:
+    from analysis.loader import Checkpoint
+
+PAPER_DIR = Path("paco-paper")
+"""Where ``--paper`` alone writes without ``--out`` (the paper's numbers belong to no run)."""
+
+VIEWS = ("pca", "heatmap", "tables", "curves", "continual", "paper", "video")
+_NEWEST = "newest"  # --video given without a checkpoint
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``paco analyze``."""
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.description = (
+        "Figures and tables from training runs, checkpoints, `paco extend` reports and the\n"
+        "paper's own numbers. Headless (matplotlib Agg): figures are written as PNG and PDF,\n"
+        "tables as Markdown, LaTeX and CSV, and every path written is printed."
+    )
+    parser.epilog = (
+        "inputs:\n"
+        "  checkpoint views (--pca, --heatmap, --video) use --checkpoint, default the newest\n"
+        "  run under checkpoints/; run views (--tables, --curves) use --runs, default the run\n"
+        "  folders of those checkpoints.\n"
+        "output folders (without --out):\n"
+        "  checkpoint views: RUN/analysis/ in the checkpoint's run folder\n"
+        "  run views: analysis/ in the folder that holds all the runs (a sweep folder)\n"
+        "  --continual: analysis/ beside extension.json\n"
+        "  --paper: paper/ in the first of those folders, or ./paco-paper/ when alone\n"
+        "  with --out DIR: DIR itself (DIR/<run name> when checkpoints of several runs are\n"
+        "  drawn), and DIR/paper/ for --paper\n"
+        "statistics:\n"
+        "  tables and curve bands use the sample standard deviation over seeds (ddof=1);\n"
+        "  the paper's numbers are shown as published, in percent.\n"
+        "examples:\n"
+        "  paco analyze --pca --heatmap --checkpoint checkpoints/RUN\n"
+        "  paco analyze --tables --curves --runs checkpoints/sweep --at-steps 1e6,2e6\n"
+        "  paco analyze --paper\n"
+        "  paco analyze --all --runs checkpoints/sweep --out report/"
+    )
+    views = parser.add_argument_group("views")
+    views.add_argument("--pca", action="store_true",
+                       help="2-D PCA of the tasks' compositional vectors (Figure 8); needs 3+ tasks")
+    views.add_argument("--heatmap", action="store_true",
+                       help="the compositional matrix W with its values (Figures 6 and 7)")
+    views.add_argument("--tables", action="store_true",
+                       help="success mean ± std over seeds per method, beside the paper's (Table 6)")
+    views.add_argument("--curves", action="store_true",
+                       help="mean success against env steps with a ± std band (Figure 5)")
+    views.add_argument("--continual", type=Path, metavar="PATH",
+                       help="forgetting matrix and K over the stages, from a `paco extend` "
+                            "report: extension.json, or the folder or checkpoint beside it")
+    views.add_argument("--paper", action="store_true",
+                       help="the paper's Figures 7, 8(b), Table 6 as curves, Tables 4-8 as "
+                            "Markdown and LaTeX, from its published numbers")
+    views.add_argument("--video", nargs="?", const=_NEWEST, metavar="CHECKPOINT",
+                       help="one evaluation episode per task as MP4 or GIF (default checkpoint: "
+                            "as for --checkpoint)")
+    views.add_argument("--all", action="store_true",
+                       help="every view its inputs allow; the others are skipped with a note")
+    inputs = parser.add_argument_group("inputs and outputs")
+    inputs.add_argument("--checkpoint", type=Path, action="append", default=[], metavar="PATH",
+                        help="checkpoint file or run folder (its newest checkpoint); repeatable")
+    inputs.add_argument("--runs", type=Path, nargs="+", action="extend", default=[], metavar="DIR",
+                        help="run folders, or folders holding run folders (a sweep)")
+    inputs.add_argument("--out", type=Path, metavar="DIR", help="write everything here")
+    options = parser.add_argument_group("options")
+    options.add_argument("--at-steps", metavar="LIST",
+                         help="also tabulate at these total env steps, e.g. 1e6,2e6: each run's "
+                              "nearest evaluation, if within eval_every/2")
+    options.add_argument("--video-format", choices=["auto", "mp4", "gif"], default="auto",
+                         help="auto: MP4 if imageio-ffmpeg is installed, else GIF (default: auto)")
+    options.add_argument("--video-size", type=int, default=320, metavar="PX",
+                         help="frame width and height, 64-480 (default: 320)")
+    options.add_argument("--video-tasks", metavar="LIST",
+                         help="render only these tasks, e.g. reach,push (default: every task)")
+    options.add_argument("--video-seed", type=int, default=12345, metavar="N",
+                         help="reset seed of the rendered episodes (default: 12345)")
+
+
+@dataclass
+class _Job:
+    """One view on one input: ``write(out)`` writes its files and returns their paths."""
+
+    out: Path
+    write: Callable[[Path], list[Path]]
+
+
+def _requested(args: argparse.Namespace) -> set[str]:
+    flags = {
+        "pca": args.pca, "heatmap": args.heatmap, "tables": args.tables, "curves": args.curves,
+        "continual": args.continual is not None, "paper": args.paper,
+        "video": args.video is not None,
+    }
+    return {view for view, on in flags.items() if on}
+
+
+def run(args: argparse.Namespace) -> int:
+    """Plan every requested view, check its inputs, then write it and print the paths."""
+    explicit = _requested(args)
+    wanted = set(VIEWS) if args.all else explicit
+    if not wanted:
+        raise PacoError("choose a view: --pca, --heatmap, --tables, --curves, --continual PATH, "
+                        "--paper, --video or --all")
+    if args.at_steps is not None and "tables" not in wanted:
+        raise PacoError("--at-steps applies to --tables")
+    if args.video_tasks is not None and "video" not in wanted:
+        raise PacoError("--video-tasks applies to --video")
+    planner = _Planner(args, explicit)
+    jobs = planner.plan(wanted)
+    for job in jobs:
+        for path in job.write(job.out):
+            print(path, flush=True)
+    return 0
+
+
+class _Planner:
+    """Turns the requested views into jobs. A view that cannot run is an error when asked for
+    by name, and a note on stderr when only ``--all`` asked for it."""
+
+    def __init__(self, args: argparse.Namespace, explicit: set[str]) -> None:
+        self.args = args
+        self.explicit = explicit
+
+    def skip(self, view: str, reason: str) -> None:
+        if view in self.explicit:
+            raise PacoError(reason)
+        print(f"note: skipping --{view}: {reason}", file=sys.stderr)
+
+    def plan(self, wanted: set[str]) -> list[_Job]:
+        jobs: list[_Job] = []
+        if wanted & {"pca", "heatmap"}:
+            jobs += self.composition_jobs(wanted)
+        if wanted & {"tables", "curves"}:
+            jobs += self.run_jobs(wanted)
+        if "continual" in wanted:
+            jobs += self.continual_jobs()
+        if "paper" in wanted:  # beside the other views' files, or on its own in ./paco-paper
+            from analysis import paper
+
+            out = self.args.out or (jobs[0].out if jobs else None)
+            jobs.append(_Job(out / "paper" if out else PAPER_DIR, paper.write))
+        if "video" in wanted:  # last: the slowest
+            jobs += self.video_jobs()
+        return jobs
+
+    @functools.cached_property
+    def checkpoints(self) -> list[Checkpoint]:
+        """--checkpoint's checkpoints, or the newest run's; under --all, none is not an error."""
+        from analysis.loader import load_checkpoints
+
+        try:
+            return load_checkpoints(self.args.checkpoint)
+        except PacoError as e:
+            if self.args.checkpoint or not self.args.all or self.explicit & {"pca", "heatmap"}:
+                raise
+            print(f"note: skipping the checkpoint views: {e}", file=sys.stderr)
+            return []
+
+    def checkpoint_out(self, ck: Checkpoint, checkpoints: list[Checkpoint]) -> Path:
+        if self.args.out is None:
+            return ck.run_dir / "analysis"
+        several = len({c.run_dir for c in checkpoints}) > 1
+        return self.args.out / ck.run_dir.name if several else self.args.out
+
+    def composition_jobs(self, wanted: set[str]) -> list[_Job]:
+        from analysis import heatmap, pca
+
+        jobs = []
+        for ck in self.checkpoints:
+            out = self.checkpoint_out(ck, self.checkpoints)
+            for view, module in (("heatmap", heatmap), ("pca", pca)):
+                if view not in wanted:
+                    continue
+                reason = heatmap.problem(ck.variant)
+                if view == "pca":
+                    reason = reason or pca.problem(ck.tasks, ck.composition)
+                if reason:
+                    self.skip(view, f"{reason} ({ck.path})")
+                else:
+                    jobs.append(_Job(out, functools.partial(module.write, ck)))
+        return jobs
+
+    def video_jobs(self) -> list[_Job]:
+        from analysis import video
+        from analysis.loader import load_checkpoints
+
+        reason = video.problem()
+        if reason:
+            self.skip("video", reason)
+            return []
+        if self.args.video in (None, _NEWEST):
+            targets = self.checkpoints
+        else:
+            targets = load_checkpoints([Path(self.args.video)])
+        a = self.args
+        fmt, size = video.video_format(a.video_format), video.check_size(a.video_size)
+        return [_Job(self.checkpoint_out(ck, targets), functools.partial(
+                    video.write, ck, tasks=video.select_tasks(ck, a.video_tasks), fmt=fmt,
+                    size=size, seed=a.video_seed))
+                for ck in targets]
+
+    def run_jobs(self, wanted: set[str]) -> list[_Job]:
+        from analysis import curves, tables
+        from analysis.loader import find_runs, group_runs, load_run
+
+        at_steps = tables.parse_steps(self.args.at_steps)
+        if self.args.runs:
+            runs = find_runs(self.args.runs)
+        else:  # the run folders of the checkpoints
+            try:
+                runs = [load_run(f) for f in dict.fromkeys(c.run_dir for c in self.checkpoints)]
+            except PacoError as e:
+                for view in sorted(wanted & {"tables", "curves"}):
+                    self.skip(view, f"{e} (or pass --runs DIR)")
+                return []
+            if not runs:
+                return []
+        settings = group_runs(runs)
+        if len(settings) > 1:
+            print(f"note: the runs cover {len(settings)} settings ("
+                  + "; ".join(s.label for s in settings) + "); writing one table per setting "
+                  "and one curve figure per setting", file=sys.stderr)
+        out = self.args.out or Path(os.path.commonpath([r.path for r in runs])) / "analysis"
+        jobs = []
+        if "tables" in wanted:
+            jobs.append(_Job(out, functools.partial(tables.write, runs, at_steps=at_steps)))
+        if "curves" in wanted:
+            jobs.append(_Job(out, functools.partial(curves.write, runs)))
+        return jobs
+
+    def continual_jobs(self) -> list[_Job]:
+        from analysis import continual
+        from analysis.loader import EXTENSION_FILE, find_extension, load_extension
+
+        if self.args.continual is not None:
+            sources = [find_extension(self.args.continual)]
+        else:  # under --all: reports beside the checkpoints, if any
+            sources = [ck.run_dir / EXTENSION_FILE for ck in self.checkpoints
+                       if (ck.run_dir / EXTENSION_FILE).exists()]
+            if not sources:
+                self.skip("continual", f"no {EXTENSION_FILE} in the checkpoints' run folders "
+                                       "(pass --continual PATH)")
+                return []
+        jobs = []
+        for source in dict.fromkeys(sources):
+            ext = load_extension(source)
+            out = self.args.out or ext.path.parent / "analysis"
+            jobs.append(_Job(out, functools.partial(continual.write, ext)))
+        return jobs

@@ -1,0 +1,88 @@
+"""Views of a ``paco extend`` report: the forgetting matrix and K over the stages.
+
+The forgetting matrix shows, after each stage (row), the success on every task (column):
+a column that fades down the rows is a task being forgotten. The second figure shows how many
+parameter groups Φ holds after each stage, marking the stages where it had to grow.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from matplotlib.patches import Rectangle
+
+from analysis import style
+from analysis.loader import Extension
+from paco.envs import short_name
+
+_DECISIONS = {  # how each stage decision is drawn: marker, colour, filled, legend text
+    "grown": ("^", style.OKABE_ITO[3], True, "Φ grown"),
+    "subspace": ("o", style.OKABE_ITO[0], False, "solved in Φ's subspace"),
+    "subspace-below-threshold": ("X", style.OKABE_ITO[6], True, "kept in the subspace, unsolved"),
+}
+
+
+def forgetting(ext: Extension, stem: Path) -> list[Path]:
+    """The stages × tasks success heatmap (PNG, PDF) and its values as CSV."""
+    tasks = [short_name(t) for t in ext.tasks]
+    labels = [short_name(s) for s in ext.stage_labels]
+    percent = 100.0 * ext.success
+    csv = stem.with_name(stem.name + ".csv")
+    csv.parent.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame(percent, index=pd.Index(ext.stage_labels, name="after_stage"),
+                 columns=ext.tasks).to_csv(csv, float_format="%.1f")
+
+    fig, ax = style.new_figure(1.8 + 0.8 * len(tasks), 1.4 + 0.45 * len(labels))
+    image = ax.imshow(np.ma.masked_invalid(percent), cmap=style.SEQUENTIAL, vmin=0, vmax=100,
+                      aspect="auto")
+    ax.set_xticks(range(len(tasks)), tasks, rotation=35, ha="right")
+    ax.set_yticks(range(len(labels)), labels)
+    ax.tick_params(length=0)
+    for spine in ax.spines.values():
+        spine.set_visible(False)
+    for (i, j), value in np.ndenumerate(percent):
+        if not np.isnan(value):
+            ax.text(j, i, f"{value:.0f}", ha="center", va="center", fontsize=9,
+                    color="black" if value > 55 else "white")
+    for i, stage_task in enumerate(ext.stage_labels):  # outline the task each stage learned
+        if stage_task in ext.tasks:
+            j = ext.tasks.index(stage_task)
+            ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="black",
+                                   linewidth=2.0))
+    ax.set_xlabel("task (outlined: the task the stage learned)")
+    ax.set_ylabel("after stage (in order)")
+    ax.set_title("Forgetting matrix: success (%) on each task")
+    fig.colorbar(image, ax=ax, shrink=0.8, label="success (%)")
+    return [*style.save(fig, stem), csv]
+
+
+def groups(ext: Extension, stem: Path) -> list[Path]:
+    """K before the first stage and after each one, marked by each stage's decision."""
+    k = [ext.stages[0].num_groups_before] + [s.num_groups_after for s in ext.stages]
+    labels = ["base"] + [short_name(s.task) for s in ext.stages]
+    fig, ax = style.new_figure(1.6 + 0.9 * len(labels), 3.6)
+    x = np.arange(len(k))
+    ax.step(x, k, where="post", color=style.OKABE_ITO[0], linewidth=1.8, zorder=2)
+    ax.scatter([0], [k[0]], s=40, color=style.OKABE_ITO[0], zorder=3)
+    for decision in dict.fromkeys(s.decision for s in ext.stages):
+        marker, colour, filled, text = _DECISIONS.get(
+            decision, ("s", style.OKABE_ITO[4], True, decision))
+        at = [i + 1 for i, s in enumerate(ext.stages) if s.decision == decision]
+        ax.scatter(at, [k[i] for i in at], s=70, marker=marker, zorder=3, label=text,
+                   facecolor=colour if filled else "white", edgecolor=colour, linewidth=1.5)
+    ax.set_xticks(x, labels, rotation=35, ha="right")
+    ax.set_xlabel("stage")
+    ax.set_ylabel("K (parameter groups)")
+    ax.set_ylim(0, max(k) + 1)
+    ax.yaxis.get_major_locator().set_params(integer=True)
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_title("Parameter groups over the stages")
+    ax.legend(loc="lower right", frameon=False)
+    return style.save(fig, stem)
+
+
+def write(ext: Extension, out: Path) -> list[Path]:
+    """``forgetting.{png,pdf,csv}`` and ``groups.{png,pdf}`` in ``out``."""
+    return [*forgetting(ext, out / "forgetting"), *groups(ext, out / "groups")]

@@ -1,0 +1,363 @@
+"""Every input of ``paco analyze``: run folders, checkpoints, extension reports, paper numbers.
+
+Views never read input files themselves; they take the objects made here, so a new view
+needs no new parsing and every bad input is reported the same way (one-line `PacoError`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from paco.checkpoint import CONFIG_FILE, METRICS_FILE, latest_run, resolve_checkpoint
+from paco.envs import BENCHMARKS, short_name
+from paco.errors import PacoError
+from paco.policy import Policy, load
+
+METHOD_NAMES = {
+    "paco": "PaCo",
+    "maskout": "PaCo-Maskout",
+    "vanilla": "PaCo-Vanilla",
+    "mtsac": "Multi-Task SAC",
+}
+"""The paper's name for each ``agent.variant`` (Tables 4-6 and Figure 5)."""
+
+EXTENSION_FILE = "extension.json"
+
+
+@dataclass(frozen=True)
+class Setting:
+    """What makes runs comparable in one table: the task set and the goal setting."""
+
+    benchmark: str
+    """``MT10``, ``MT50``, or ``custom (task, task, ...)`` for any other task list."""
+    goals: str
+    tasks: tuple[str, ...]
+
+    @property
+    def label(self) -> str:
+        return f"{self.benchmark}, {self.goals} goals"
+
+    @property
+    def slug(self) -> str:
+        """A file-name part: ``mt10-random``, or ``3tasks-<hash>-random`` for custom sets."""
+        if self.benchmark in ("MT10", "MT50"):
+            return f"{self.benchmark.lower()}-{self.goals}"
+        digest = hashlib.sha1(",".join(sorted(self.tasks)).encode()).hexdigest()[:6]
+        return f"{len(self.tasks)}tasks-{digest}-{self.goals}"
+
+
+def setting_of(config: dict[str, Any], tasks: tuple[str, ...]) -> Setting:
+    """The run's setting; an explicit task list equal to MT10's or MT50's counts as that benchmark."""
+    env = config["env"]
+    benchmark = str(env["benchmark"]).upper()
+    if env.get("tasks"):
+        named = [b.upper() for b, bt in BENCHMARKS.items() if set(bt) == set(tasks)]
+        benchmark = named[0] if named else f"custom ({', '.join(map(short_name, tasks))})"
+    return Setting(benchmark, str(env["goals"]), tuple(sorted(tasks)))
+
+
+@dataclass(frozen=True)
+class Run:
+    """One ``paco train`` run folder: its config and its evaluations (``metrics.csv``)."""
+
+    path: Path
+    config: dict[str, Any]
+    tasks: tuple[str, ...]
+    metrics: pd.DataFrame
+
+    @property
+    def variant(self) -> str:
+        return str(self.config["agent"]["variant"])
+
+    @property
+    def method(self) -> str:
+        return METHOD_NAMES.get(self.variant, self.variant)
+
+    @property
+    def num_groups(self) -> int | None:
+        """K; None for ``mtsac``, whose one-hot composition has no parameter groups."""
+        return None if self.variant == "mtsac" else int(self.config["agent"]["num_groups"])
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["seed"])
+
+    @property
+    def setting(self) -> Setting:
+        return setting_of(self.config, self.tasks)
+
+    @property
+    def final_env_steps(self) -> int:
+        return int(self.metrics["env_steps"].iloc[-1])
+
+
+def load_run(path: Path) -> Run:
+    """Read one run folder; a missing or empty ``metrics.csv`` is an error naming the run."""
+    path = Path(path)
+    try:
+        saved = json.loads((path / CONFIG_FILE).read_text())
+        config, tasks = saved["config"], tuple(saved["tasks"])
+    except FileNotFoundError:
+        raise PacoError(f"{path} is not a paco run folder (no {CONFIG_FILE})") from None
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise PacoError(f"{path / CONFIG_FILE} is not a paco run config ({e})") from None
+    metrics_file = path / METRICS_FILE
+    if not metrics_file.exists():
+        raise PacoError(f"run {path} has no {METRICS_FILE}; it has not finished an evaluation yet")
+    try:
+        metrics = pd.read_csv(metrics_file)
+    except pd.errors.EmptyDataError:
+        metrics = pd.DataFrame()
+    missing = {"env_steps", "mean_success"} - set(metrics.columns)
+    if metrics.empty or missing:
+        raise PacoError(f"{metrics_file} holds no evaluations (no rows, or no env_steps and "
+                        "mean_success columns)")
+    return Run(path, config, tasks, metrics.sort_values("env_steps", ignore_index=True))
+
+
+def unique_paths(paths: list[Path]) -> list[Path]:
+    """``paths`` without repeats of the same file, each kept as first spelled (for printing)."""
+    seen: set[Path] = set()
+    out = []
+    for path in paths:
+        if path.resolve() not in seen:
+            seen.add(path.resolve())
+            out.append(path)
+    return out
+
+
+def find_runs(paths: list[Path]) -> list[Run]:
+    """Runs named by ``--runs``: run folders, or folders (sweeps) holding run folders at any depth."""
+    found: list[Path] = []
+    for path in map(Path, paths):
+        if not path.is_dir():
+            raise PacoError(f"--runs {path}: no such folder")
+        if (path / CONFIG_FILE).exists():
+            found.append(path)
+        else:
+            found += sorted(p.parent for p in path.rglob(CONFIG_FILE))
+    extended = [p for p in found if (p / EXTENSION_FILE).exists() and not (p / METRICS_FILE).exists()]
+    for path in extended:
+        print(f"note: skipping {path}: a `paco extend` folder, not a training run "
+              "(see --continual)", file=sys.stderr)
+    found = [p for p in found if p not in extended]
+    if not found:
+        where = ", ".join(map(str, paths))
+        raise PacoError(f"no runs found in {where} (a run folder holds {CONFIG_FILE} and "
+                        f"{METRICS_FILE}; make one with `paco train`)")
+    return [load_run(p) for p in unique_paths(found)]
+
+
+def group_runs(runs: list[Run]) -> dict[Setting, list[Run]]:
+    """Runs by setting: MT10, then MT50, then custom task sets; fixed goals before random."""
+    groups: dict[Setting, list[Run]] = {}
+    for run in runs:
+        groups.setdefault(run.setting, []).append(run)
+    rank = {"MT10": 0, "MT50": 1}
+    order = sorted(groups, key=lambda s: (rank.get(s.benchmark, 2), s.benchmark, s.goals))
+    return {s: groups[s] for s in order}
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A loaded checkpoint: its policy and the composition table W it learned."""
+
+    policy: Policy
+    env_steps: int | None
+    """From the file name ``step_<env steps>.ckpt``; None for files named otherwise."""
+
+    @property
+    def path(self) -> Path:
+        return self.policy.path
+
+    @property
+    def run_dir(self) -> Path:
+        """The run folder the file sits in (``RUN/checkpoints/step_*.ckpt``)."""
+        parent = self.path.parent
+        return parent.parent if parent.name == "checkpoints" else parent
+
+    @property
+    def tasks(self) -> list[str]:
+        return self.policy.tasks
+
+    @property
+    def composition(self) -> np.ndarray:
+        """W as a T × K float array, one row per task."""
+        return self.policy.composition.numpy().astype(float)
+
+    @property
+    def variant(self) -> str:
+        return self.policy.config.agent.variant
+
+    @property
+    def name(self) -> str:
+        """``step_000000000400``: the file's stem, used in output names."""
+        return self.path.stem
+
+    @property
+    def label(self) -> str:
+        """Two lines for figure titles: the run folder, and the checkpoint's env steps."""
+        if self.env_steps is None:
+            return f"{self.run_dir.name}\n{self.path.name}"
+        return f"{self.run_dir.name}\nat {self.env_steps:,} env steps"
+
+
+def load_checkpoints(paths: list[Path]) -> list[Checkpoint]:
+    """Checkpoints from files or run folders; none given means the newest run's newest one."""
+    files = [resolve_checkpoint(p) for p in paths] if paths else [resolve_checkpoint(latest_run())]
+    out = []
+    for file in unique_paths(files):
+        digits = file.stem.removeprefix("step_")
+        steps = int(digits) if file.stem.startswith("step_") and digits.isdigit() else None
+        out.append(Checkpoint(load(file), steps))
+    return out
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One ``paco extend`` stage: the new task and what happened to Φ."""
+
+    task: str
+    decision: str
+    success: float
+    num_groups_before: int
+    num_groups_after: int
+
+
+@dataclass(frozen=True)
+class Extension:
+    """A ``paco extend`` report: its stages and the forgetting matrix (stages × tasks)."""
+
+    path: Path
+    stages: list[Stage]
+    tasks: list[str]
+    stage_labels: list[str]
+    success: np.ndarray
+    """Success (fraction) on task j after stage i; NaN where it was not measured."""
+
+
+def find_extension(path: Path) -> Path:
+    """The ``extension.json`` that a file, a run folder or a checkpoint inside one points to."""
+    path = Path(path)
+    if path.is_file() and path.suffix == ".json":
+        return path
+    if not path.exists():
+        raise PacoError(f"--continual {path}: no such file or folder")
+    base = path if path.is_dir() else path.parent
+    if base.name == "checkpoints":
+        base = base.parent
+    for candidate in (base / EXTENSION_FILE, base.parent / EXTENSION_FILE):
+        if candidate.exists():
+            return candidate
+    raise PacoError(f"no {EXTENSION_FILE} in {base} or beside it; `paco extend` writes one")
+
+
+def load_extension(path: Path) -> Extension:
+    """Read an extension report; a missing key is an error that names it."""
+    file = find_extension(path)
+    try:
+        data = json.loads(file.read_text())
+    except json.JSONDecodeError as e:
+        raise PacoError(f"{file} is not valid JSON: {e}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("stages"), list) or not data["stages"]:
+        raise PacoError(f"{file} has no 'stages' list")
+    stages = [_stage(file, i, s) for i, s in enumerate(data["stages"])]
+    if "forgetting_matrix" in data:
+        tasks, labels, success = _matrix(file, data["forgetting_matrix"])
+    else:
+        tasks, labels, success = _matrix_from_stages(file, data["stages"])
+    if np.nanmax(np.append(success, 0.0)) > 1.0 or np.nanmin(np.append(success, 0.0)) < 0.0:
+        raise PacoError(f"{file}: success values must be fractions in [0, 1]")
+    return Extension(file, stages, tasks, labels, success)
+
+
+def _need(file: Path, obj: Any, key: str, where: str, alias: str | None = None) -> Any:
+    """``obj[key]`` (or ``obj[alias]``); missing, it is an error naming the key and where."""
+    if isinstance(obj, dict) and key in obj:
+        return obj[key]
+    if isinstance(obj, dict) and alias in obj:
+        return obj[alias]
+    also = f" (or '{alias}')" if alias else ""
+    raise PacoError(f"{file}: {where} has no '{key}'{also}")
+
+
+def _stage(file: Path, i: int, s: Any) -> Stage:
+    where = f"stages[{i}]"
+    try:
+        return Stage(
+            task=str(_need(file, s, "task", where)),
+            decision=str(_need(file, s, "decision", where)),
+            success=float(_need(file, s, "success", where)),
+            num_groups_before=int(_need(file, s, "num_groups_before", where, "k_before")),
+            num_groups_after=int(_need(file, s, "num_groups_after", where, "k_after")),
+        )
+    except (TypeError, ValueError) as e:
+        raise PacoError(f"{file}: {where} has a value of the wrong type ({e})") from None
+
+
+def _fraction(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
+def _matrix(file: Path, fm: Any) -> tuple[list[str], list[str], np.ndarray]:
+    tasks = [str(t) for t in _need(file, fm, "tasks", "forgetting_matrix")]
+    labels = [str(s) for s in _need(file, fm, "stages", "forgetting_matrix")]
+    rows = _need(file, fm, "success", "forgetting_matrix")
+    try:
+        success = np.array([[_fraction(v) for v in row] for row in rows], dtype=float)
+    except (TypeError, ValueError):
+        raise PacoError(f"{file}: forgetting_matrix.success must be a list of lists of numbers") from None
+    if success.shape != (len(labels), len(tasks)):
+        raise PacoError(f"{file}: forgetting_matrix.success is {success.shape[0]}×"
+                        f"{success.shape[1] if success.ndim == 2 else 0}, expected "
+                        f"{len(labels)} stages × {len(tasks)} tasks")
+    return tasks, labels, success
+
+
+def _matrix_from_stages(file: Path, stages: list[Any]) -> tuple[list[str], list[str], np.ndarray]:
+    """Without a ``forgetting_matrix``, rebuild it from each stage's ``old_task_success``."""
+    rows = []
+    for i, s in enumerate(stages):
+        old = s.get("old_task_success") if isinstance(s, dict) else None
+        if not isinstance(old, dict):
+            raise PacoError(f"{file} has no 'forgetting_matrix', and stages[{i}] has no "
+                            "'old_task_success' to rebuild it from")
+        rows.append({**old, s["task"]: s["success"]})
+    tasks = list(dict.fromkeys(t for row in rows for t in row))
+    success = np.array([[_fraction(row.get(t)) for t in tasks] for row in rows], dtype=float)
+    return tasks, [str(s["task"]) for s in stages], success
+
+
+DATA_DIR = Path(__file__).parent / "data"
+"""The paper's numbers, copied from its tables (shipped as package data)."""
+
+
+def _data_file(name: str) -> Path:
+    return DATA_DIR / name
+
+
+def paper_results() -> pd.DataFrame:
+    """Tables 4, 5 and 6 of the paper: success rate (%) mean and std per method."""
+    df = pd.read_csv(_data_file("reference_results.csv"))
+    df["total_env_steps"] = df["total_env_steps"].astype("Int64")
+    return df
+
+
+def paper_composition() -> tuple[list[str], np.ndarray]:
+    """Figure 7's W (MT10-fixed) as task names and a T × K array."""
+    df = pd.read_csv(_data_file("compositional_vectors_mt10_fixed.csv"), index_col="row")
+    return [str(c) for c in df.columns], df.to_numpy(dtype=float).T
+
+
+def paper_hyperparameters() -> pd.DataFrame:
+    """Tables 7 and 8 of the paper."""
+    return pd.read_csv(_data_file("hyperparameters.csv"), dtype=str)

@@ -1,0 +1,113 @@
+"""The tasks' compositional vectors projected to 2-D with PCA (Figure 8 of the paper).
+
+Each task is one sample (its row w_τ of W), so tasks that the agent composes alike land close
+together. The coordinates are written as CSV beside the figure, for checking and re-plotting.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.transforms import Bbox
+from sklearn.decomposition import PCA
+
+from analysis import style
+from analysis.loader import Checkpoint
+from paco.envs import short_name
+
+# Label offsets tried around each point, in typographic points: right, left, above, below,
+# the diagonals, then the same further out.
+_OFFSETS = tuple(
+    (sx * d, sy * d, ha, va)
+    for d in (6, 14)
+    for sx, sy, ha, va in ((1, 0, "left", "center"), (-1, 0, "right", "center"),
+                           (0, 1, "center", "bottom"), (0, -1, "center", "top"),
+                           (0.8, 0.8, "left", "bottom"), (-0.8, 0.8, "right", "bottom"),
+                           (0.8, -0.8, "left", "top"), (-0.8, -0.8, "right", "top"))
+)
+_NEAR = 8  # the first _NEAR offsets sit next to the point; the others get a leader line
+_PAD = 3.0  # pixels kept clear around each label
+
+
+def problem(tasks: list[str], composition: np.ndarray) -> str | None:
+    """Why W cannot be projected to 2-D, or None if it can."""
+    if len(tasks) < 3:
+        return f"PCA needs at least 3 tasks; this checkpoint has {len(tasks)}"
+    if composition.shape[1] < 2:
+        return f"PCA to 2-D needs at least 2 parameter groups; this checkpoint has K={composition.shape[1]}"
+    return None
+
+
+def pca_coords(composition: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The T × 2 projection of W's rows and the fraction of variance each axis explains."""
+    pca = PCA(n_components=2)
+    return pca.fit_transform(composition), pca.explained_variance_ratio_
+
+
+def plot(tasks: list[str], composition: np.ndarray, stem: Path, title: str) -> list[Path]:
+    """Write the labelled scatter (PNG, PDF) and its coordinates (CSV); return the paths."""
+    coords, ratio = pca_coords(composition)
+    names = [short_name(t) for t in tasks]
+    csv = stem.with_name(stem.name + ".csv")
+    csv.parent.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame({"task": names, "pc1": coords[:, 0], "pc2": coords[:, 1]}).to_csv(csv, index=False)
+
+    grow = float(np.clip(np.sqrt(len(tasks) / 12), 1.0, 2.0))  # room for MT50's 50 labels
+    fig, ax = style.new_figure(6.0 * grow, 4.8 * grow)
+    ax.scatter(coords[:, 0], coords[:, 1], s=40, color=style.OKABE_ITO[0], zorder=3)
+    ax.set_xlabel(f"PC1 ({100 * ratio[0]:.1f} % of variance)")
+    ax.set_ylabel(f"PC2 ({100 * ratio[1]:.1f} % of variance)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.margins(0.2)
+    _place_labels(ax, coords, names)
+    return [*style.save(fig, stem), csv]
+
+
+def _place_labels(ax: Axes, coords: np.ndarray, names: list[str]) -> None:
+    """Put each name where it overlaps the fewest labels and points placed so far.
+
+    The most crowded points are labelled first, so they get the nearest places; a label
+    pushed further out gets a thin leader line to its point.
+    """
+    fig = ax.figure
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    pixels = ax.transData.transform(coords)
+    taken = [Bbox.from_bounds(x - 4, y - 4, 8, 8) for x, y in pixels]
+    frame = ax.get_window_extent(renderer)
+    distances = np.linalg.norm(pixels[:, None] - pixels[None], axis=-1)
+    for i in np.argsort(np.sort(distances, axis=1)[:, 1] if len(pixels) > 1 else [0]):
+        best: tuple[float, int, Bbox] | None = None
+        for j, (dx, dy, ha, va) in enumerate(_OFFSETS):
+            text = ax.annotate(names[i], coords[i], xytext=(dx, dy), textcoords="offset points",
+                               ha=ha, va=va, fontsize=9)
+            box = text.get_window_extent(renderer).padded(_PAD)
+            text.remove()
+            cost = sum(_overlap(box, other) for other in taken)
+            cost += box.width * box.height - _overlap(box, frame)  # outside the axes
+            if best is None or cost < best[0]:
+                best = (cost, j, box)
+            if cost == 0:
+                break
+        assert best is not None
+        _, j, box = best
+        dx, dy, ha, va = _OFFSETS[j]
+        leader = {"arrowstyle": "-", "color": "0.55", "lw": 0.6, "shrinkA": 0, "shrinkB": 4}
+        ax.annotate(names[i], coords[i], xytext=(dx, dy), textcoords="offset points", ha=ha,
+                    va=va, fontsize=9, arrowprops=leader if j >= _NEAR else None)
+        taken.append(box)
+
+
+def _overlap(a: Bbox, b: Bbox) -> float:
+    w = min(a.x1, b.x1) - max(a.x0, b.x0)
+    h = min(a.y1, b.y1) - max(a.y0, b.y0)
+    return max(w, 0.0) * max(h, 0.0)
+
+
+def write(ck: Checkpoint, out: Path) -> list[Path]:
+    """Figure 8 for one checkpoint: ``pca_<checkpoint>.{png,pdf,csv}`` in ``out``."""
+    return plot(ck.tasks, ck.composition, out / f"pca_{ck.name}", f"PCA of W: {ck.label}")

@@ -1,0 +1,151 @@
+"""``paco analyze`` on real checkpoints: PCA against scikit-learn, every view of --all, errors.
+
+The module trains two tiny real runs (3 tasks and 2 tasks, one evaluation each) and shares them.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from PIL import Image
+from sklearn.decomposition import PCA
+
+import paco
+from analysis import video
+from paco.cli import main
+
+TASKS = ["reach-v3", "push-v3", "window-open-v3"]
+
+
+def tiny_run(root: Path, tasks: list[str]) -> Path:
+    """A real smoke run on ``tasks``: 50 steps per task (exploration only), then one evaluation."""
+    run_dir = root / f"{len(tasks)}tasks"
+    steps = str(50 * len(tasks))
+    rc = main(["train", "--preset", "smoke", "--tasks", ",".join(tasks), "--steps", steps,
+               "--eval-every", steps, "--run-dir", str(run_dir), "--no-progress", "--seed", "3"])
+    assert rc == 0
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def three_task_run(tmp_path_factory) -> Path:
+    return tiny_run(tmp_path_factory.mktemp("analysis"), TASKS)
+
+
+@pytest.fixture(scope="module")
+def two_task_run(tmp_path_factory) -> Path:
+    return tiny_run(tmp_path_factory.mktemp("analysis"), TASKS[:2])
+
+
+def analyze(capsys, *argv: str) -> tuple[int, list[str], str]:
+    """Run ``paco analyze ARGV``; return the exit code, the printed lines and stderr."""
+    capsys.readouterr()
+    rc = main(["analyze", *argv])
+    out, err = capsys.readouterr()
+    return rc, out.splitlines(), err
+
+
+def check_file(path: Path) -> None:
+    """The file exists, is not empty, and is a valid file of the kind its suffix says."""
+    data = path.read_bytes()
+    assert len(data) > 100, path
+    if path.suffix == ".png":
+        assert data.startswith(b"\x89PNG\r\n\x1a\n"), path
+        with Image.open(path) as im:
+            im.verify()
+    elif path.suffix == ".pdf":
+        assert data.startswith(b"%PDF-") and b"%%EOF" in data[-1024:], path
+    elif path.suffix == ".gif":
+        assert data.startswith((b"GIF87a", b"GIF89a")), path
+
+
+def one_line_error(rc: int, err: str, text: str) -> None:
+    assert rc == 2
+    assert err.endswith("\n") and err.count("\n") == 1, err
+    assert err.startswith("paco analyze: error: ") and text in err, err
+
+
+def test_pca_coordinates_equal_sklearn(three_task_run, tmp_path, capsys):
+    rc, printed, _ = analyze(capsys, "--pca", "--checkpoint", str(three_task_run),
+                             "--out", str(tmp_path))
+    assert rc == 0
+    coords = pd.read_csv(next(Path(p) for p in printed if p.endswith(".csv")))
+    assert list(coords["task"]) == ["reach", "push", "window-open"]
+    w = paco.load(three_task_run).composition.numpy().astype(float)
+    expected = PCA(n_components=2).fit_transform(w)
+    for i, column in enumerate(("pc1", "pc2")):
+        got = coords[column].to_numpy()
+        assert np.allclose(got, expected[:, i], atol=1e-6) or np.allclose(got, -expected[:, i],
+                                                                          atol=1e-6)
+
+
+def test_all_writes_every_view_as_valid_files(three_task_run, capsys):
+    rc, printed, err = analyze(capsys, "--all", "--checkpoint", str(three_task_run),
+                               "--video-tasks", "reach", "--video-size", "64",
+                               "--video-format", "gif")
+    assert rc == 0
+    paths = [Path(p) for p in printed]
+    out = three_task_run / "analysis"
+    assert all(p.is_relative_to(out) for p in paths), "default --out is RUN/analysis"
+    names = {p.relative_to(out).as_posix() for p in paths}
+    step = "step_000000000150"
+    expected = {f"pca_{step}.png", f"pca_{step}.pdf", f"pca_{step}.csv",
+                f"heatmap_{step}.png", f"heatmap_{step}.pdf",
+                "success_table.md", "success_table.tex", "success_table.csv",
+                "paper/fig8b_pca.png", "paper/fig7_heatmap.pdf", "paper/table6.md"}
+    assert expected <= names
+    assert sum(n.startswith("curves_") and n.endswith(".png") for n in names) == 1
+    if video.problem() is None:
+        assert f"video_{step}_reach.gif" in names
+        with Image.open(out / f"video_{step}_reach.gif") as im:
+            assert im.size == (64, 64) and im.n_frames == 51  # reset frame + 50 steps
+    assert "note: skipping --continual" in err
+    for path in paths:
+        check_file(path)
+
+
+def test_default_checkpoint_is_the_newest_run(three_task_run, tmp_path, monkeypatch, capsys):
+    shutil.copytree(three_task_run / "checkpoints", tmp_path / "checkpoints" / "r1" / "checkpoints")
+    monkeypatch.chdir(tmp_path)
+    rc, printed, _ = analyze(capsys, "--heatmap")
+    assert rc == 0
+    assert printed == [f"checkpoints/r1/analysis/heatmap_step_000000000150.{s}" for s in ("png", "pdf")]
+
+
+def test_pca_needs_three_tasks(two_task_run, capsys):
+    rc, _, err = analyze(capsys, "--pca", "--heatmap", "--checkpoint", str(two_task_run))
+    one_line_error(rc, err, "PCA needs at least 3 tasks")
+    assert not (two_task_run / "analysis").exists(), "nothing is written before the check"
+
+
+def test_no_checkpoint_anywhere(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    rc, _, err = analyze(capsys, "--heatmap")
+    one_line_error(rc, err, "no checkpoints under checkpoints/")
+
+
+def test_video_without_renderer_says_what_to_install(three_task_run, monkeypatch, capsys):
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setattr(video.ctypes.util, "find_library", lambda name: None)
+    rc, _, err = analyze(capsys, "--video", str(three_task_run))
+    one_line_error(rc, err, "apt-get install libosmesa6")
+
+
+def test_video_unknown_task(three_task_run, capsys):
+    if video.problem():
+        pytest.skip(video.problem())
+    rc, _, err = analyze(capsys, "--video", str(three_task_run), "--video-tasks", "door-open")
+    one_line_error(rc, err, "door-open is not a task of")
+
+
+def test_cli_module_is_cheap_to_import():
+    code = ("import sys, analysis.cli; "
+            "print([m for m in ('matplotlib', 'pandas', 'sklearn', 'torch') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -1,0 +1,284 @@
+"""``paco analyze`` on files with known contents: tables, curves, the paper views, extend reports.
+
+Run folders are written here (``config.json`` and ``metrics.csv`` with chosen success rates),
+so every mean and std is known exactly. No training happens in this module.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import statistics
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from sklearn.decomposition import PCA
+from test_analysis import analyze, check_file, one_line_error
+
+from analysis.loader import DATA_DIR
+from paco.config import AgentConfig, EnvConfig, TrainConfig, to_dict
+from paco.envs import BENCHMARKS
+
+SHARED_PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper"
+
+
+def write_run(folder: Path, variant: str, seed: int, success: dict[int, float],
+              tasks: tuple[str, ...] = (), goals: str = "random") -> Path:
+    """A run folder as ``paco train`` leaves it, with ``mean_success`` at the given env steps."""
+    cfg = TrainConfig(env=EnvConfig(tasks=tasks, goals=goals), agent=AgentConfig(variant=variant),
+                      seed=seed)
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(
+        {"config": to_dict(cfg), "tasks": list(tasks or BENCHMARKS["mt10"]), "seed": seed}))
+    with open(folder / "metrics.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["env_steps", "updates", "mean_success"])
+        writer.writerows([steps, steps // 10, value] for steps, value in success.items())
+    return folder
+
+
+# Mean success (fraction) per seed at 0.5M, 1M and 2M env steps, MT10 with random goals.
+PACO = {0: [0.1, 0.2, 0.5], 1: [0.1, 0.4, 0.6], 2: [0.2, 0.9, 0.85]}
+MTSAC = {0: [0.3, 0.35, 0.4], 1: [0.1, 0.25, 0.3]}
+STEPS = [500_000, 1_000_000, 2_000_000]
+
+
+@pytest.fixture
+def sweep(tmp_path) -> Path:
+    for seed, values in PACO.items():
+        write_run(tmp_path / "sweep" / f"paco-s{seed}", "paco", seed, dict(zip(STEPS, values, strict=True)))
+    for seed, values in MTSAC.items():
+        write_run(tmp_path / "sweep" / f"mtsac-s{seed}", "mtsac", seed, dict(zip(STEPS, values, strict=True)))
+    return tmp_path / "sweep"
+
+
+def pct(values: list[float]) -> list[float]:
+    return [100 * v for v in values]
+
+
+def test_mean_and_sample_std_are_exact(sweep, capsys):
+    rc, printed, err = analyze(capsys, "--tables", "--runs", str(sweep), "--at-steps", "1e6")
+    assert rc == 0 and err == ""
+    assert printed == [str(sweep / "analysis" / f"success_table.{s}") for s in ("md", "tex", "csv")]
+    df = pd.read_csv(sweep / "analysis" / "success_table.csv", dtype={"step": str})
+    for method, runs in (("PaCo", PACO), ("Multi-Task SAC", MTSAC)):
+        for step, index in (("1000000", 1), ("final", 2)):
+            values = pct([v[index] for v in runs.values()])
+            row = df[(df["method"] == method) & (df["step"] == step)].iloc[0]
+            assert row["n_seeds"] == len(values)
+            assert row["success_mean"] == pytest.approx(statistics.mean(values), rel=1e-12)
+            assert row["success_std_sample"] == pytest.approx(statistics.stdev(values), rel=1e-12)
+            assert row["success_std_sample"] != pytest.approx(statistics.pstdev(values))
+    markdown = (sweep / "analysis" / "success_table.md").read_text()
+    # PaCo at 1M: 20, 40, 90 -> 50 ± sqrt(1300); final: 50, 60, 85 -> 65 ± sqrt(325).
+    # Beside them, Table 6's PaCo at 1M and at its last step (20M).
+    assert "| Method | K | Seeds | 1M | paper 1M | final (2M) | paper final |" in markdown
+    assert "| PaCo | 5 | 3 | 50.0 ± 36.1 | 30.5 ± 9.5 | 65.0 ± 18.0 | 85.4 ± 4.5 |" in markdown
+    assert "| Multi-Task SAC | – | 2 | 30.0 ± 7.1 | 34.9 ± 12.9 | 35.0 ± 7.1 | 62.9 ± 8.0 |" in markdown
+    assert "sample standard deviation (ddof=1)" in markdown
+    latex = (sweep / "analysis" / "success_table.tex").read_text()
+    assert r"PaCo & 5 & 3 & 50.0 $\pm$ 36.1 & 30.5 $\pm$ 9.5" in latex
+    assert "sample standard deviation (ddof=1)" in latex
+
+
+def test_steps_without_a_near_evaluation_leave_the_run_out(sweep, capsys):
+    write_run(sweep / "paco-short", "paco", 7, {500_000: 1.0})
+    rc, _, _ = analyze(capsys, "--tables", "--runs", str(sweep), "--at-steps",
+                       "5e5,1e6,1.08e6,1.5e6")
+    assert rc == 0
+    df = pd.read_csv(sweep / "analysis" / "success_table.csv", dtype={"step": str})
+    paco = df[df["method"] == "PaCo"].set_index("step")
+    assert paco.loc["500000", "n_seeds"] == 4 and paco.loc["1000000", "n_seeds"] == 3
+    # eval_every is 200k: 1.08M takes the 1M evaluation, 1.5M is 500k from any.
+    assert paco.loc["1080000", "n_seeds"] == 3 and paco.loc["1080000", "env_steps_max"] == 1_000_000
+    assert paco.loc["1500000", "n_seeds"] == 0 and np.isnan(paco.loc["1500000", "success_mean"])
+    assert paco.loc["final", "n_seeds"] == 4 and paco.loc["final", "env_steps_min"] == 500_000
+    assert "| 1.5M |" in (sweep / "analysis" / "success_table.md").read_text()
+
+
+def test_mixed_benchmarks_give_one_table_each(sweep, capsys):
+    write_run(sweep / "custom", "paco", 0, {1000: 0.5}, tasks=("reach-v3", "push-v3"))
+    write_run(sweep / "fixed", "paco", 0, {1000: 0.25}, goals="fixed")
+    rc, _, err = analyze(capsys, "--tables", "--curves", "--runs", str(sweep))
+    assert rc == 0
+    assert "runs cover 3 settings" in err and "one table per setting" in err
+    markdown = (sweep / "analysis" / "success_table.md").read_text()
+    assert [line for line in markdown.splitlines() if line.startswith("## ")] == [
+        "## MT10, fixed goals", "## MT10, random goals", "## custom (reach, push), random goals"]
+    assert "| PaCo | 5 | 1 | 25.0 | 93.3 ± 5.8 |" in markdown  # Table 4 beside MT10-fixed
+    curves = sorted((sweep / "analysis").glob("curves_*"))
+    assert len(curves) == 6
+    for path in curves:
+        check_file(path)
+
+
+def test_no_runs_found(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    rc, _, err = analyze(capsys, "--tables", "--runs", str(tmp_path / "empty"))
+    one_line_error(rc, err, "no runs found in")
+
+
+def test_run_without_metrics(sweep, capsys):
+    (sweep / "paco-s1" / "metrics.csv").unlink()
+    rc, _, err = analyze(capsys, "--curves", "--runs", str(sweep))
+    one_line_error(rc, err, "has no metrics.csv")
+
+
+def test_extend_folders_in_a_sweep_are_skipped(sweep, capsys):
+    extended = sweep / "paco-s0-extended"
+    shutil.copytree(sweep / "paco-s0", extended)
+    (extended / "metrics.csv").unlink()
+    (extended / "extension.json").write_text("{}")
+    rc, _, err = analyze(capsys, "--tables", "--runs", str(sweep))
+    assert rc == 0 and f"note: skipping {extended}: a `paco extend` folder" in err
+
+
+def test_bad_steps_and_no_view(sweep, capsys):
+    rc, _, err = analyze(capsys, "--tables", "--runs", str(sweep), "--at-steps", "1M")
+    one_line_error(rc, err, "--at-steps expects")
+    rc, _, err = analyze(capsys, "--runs", str(sweep))
+    one_line_error(rc, err, "choose a view")
+
+
+def paper_rows() -> list[dict[str, str]]:
+    with open(DATA_DIR / "reference_results.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def markdown_cells(path: Path) -> dict[str, dict[str, str]]:
+    """A Markdown table as {first cell: {header: cell}}."""
+    lines = [line for line in path.read_text().splitlines() if line.startswith("|")]
+    split = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    header, body = split[0], split[2:]
+    return {row[0]: dict(zip(header, row, strict=True)) for row in body}
+
+
+def test_data_files_are_the_papers():
+    for name in ("reference_results.csv", "compositional_vectors_mt10_fixed.csv",
+                 "hyperparameters.csv"):
+        if SHARED_PAPER.exists():
+            assert (DATA_DIR / name).read_bytes() == (SHARED_PAPER / name).read_bytes()
+
+
+def test_paper_writes_every_file_with_the_csv_numbers(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    rc, printed, _ = analyze(capsys, "--paper")
+    assert rc == 0
+    expected = ["fig8b_pca.png", "fig8b_pca.pdf", "fig8b_pca.csv", "fig7_heatmap.png",
+                "fig7_heatmap.pdf", "table6_curves.png", "table6_curves.pdf"]
+    expected += [f"{t}.{s}" for t in ("table4", "table5", "table6", "hyperparameters")
+                 for s in ("md", "tex")]
+    assert printed == [f"paco-paper/{name}" for name in expected]
+    for name in printed:
+        check_file(tmp_path / name)
+
+    out = tmp_path / "paco-paper"
+    for row in paper_rows():
+        table = markdown_cells(out / f"table{row['table']}.md")
+        column = "Success rate (%)"
+        if row["table"] == "6":
+            column = f"{int(row['total_env_steps']) // 1_000_000}M"
+        assert table[row["method"]][column] == f"{row['success_mean']} ± {row['success_std']}"
+    # PaCo has no Table 6 numbers at 2M, 3M, 5M and 15M.
+    assert [markdown_cells(out / "table6.md")["PaCo"][c] for c in ("2M", "3M", "5M", "15M")] == ["–"] * 4
+    tex = (out / "table6.tex").read_text()
+    assert r"PaCo & 30.5 $\pm$ 9.5 & -- & -- & -- & 71.0 $\pm$ 5.5 & -- & 85.4 $\pm$ 4.5 \\" in tex
+
+    matrix = pd.read_csv(DATA_DIR / "compositional_vectors_mt10_fixed.csv", index_col="row")
+    expected_coords = PCA(n_components=2).fit_transform(matrix.to_numpy().T)
+    coords = pd.read_csv(out / "fig8b_pca.csv")
+    assert list(coords["task"]) == [c.removesuffix("-v2") for c in matrix.columns]
+    for i, column in enumerate(("pc1", "pc2")):
+        sign = np.sign(coords[column].to_numpy() @ expected_coords[:, i])
+        assert np.allclose(coords[column], sign * expected_coords[:, i])
+
+
+# Shaped like the reports ``paco extend`` writes (K as k_before / k_after, a "base" row first).
+EXTENSION = {
+    "stages": [
+        {"task": "drawer-close-v3", "decision": "subspace", "success": 0.9, "k_before": 3,
+         "k_after": 3, "old_tasks": {"success_after": {"reach-v3": 1.0, "door-open-v3": 0.8}}},
+        {"task": "window-open-v3", "decision": "grown", "success": 0.7, "k_before": 3,
+         "k_after": 4},
+        {"task": "button-press-v3", "decision": "subspace-below-threshold", "success": 0.2,
+         "k_before": 4, "k_after": 4},
+    ],
+    "forgetting_matrix": {
+        "tasks": ["reach-v3", "door-open-v3", "drawer-close-v3", "window-open-v3",
+                  "button-press-v3"],
+        "stages": ["base", "drawer-close-v3", "window-open-v3", "button-press-v3"],
+        "success": [[1.0, 0.8, None, None, None], [1.0, 0.8, 0.9, None, None],
+                    [0.9, 0.8, 0.6, 0.7, None], [0.9, 0.8, 0.6, 0.7, 0.2]],
+    },
+}
+
+
+def test_continual_views(tmp_path, capsys):
+    run = tmp_path / "extended"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "extension.json").write_text(json.dumps(EXTENSION))
+    rc, printed, _ = analyze(capsys, "--continual", str(run / "checkpoints"))
+    assert rc == 0
+    names = [Path(p).name for p in printed]
+    assert names == ["forgetting.png", "forgetting.pdf", "forgetting.csv", "groups.png", "groups.pdf"]
+    for path in printed:
+        check_file(Path(path))
+    table = pd.read_csv(run / "analysis" / "forgetting.csv", index_col=0)
+    assert list(table.index) == ["base", "drawer-close-v3", "window-open-v3", "button-press-v3"]
+    assert table.loc["window-open-v3", "drawer-close-v3"] == 60.0
+    assert np.isnan(table.loc["drawer-close-v3", "window-open-v3"])
+
+
+def test_continual_without_matrix_rebuilds_it_from_stages(tmp_path, capsys):
+    stages = [
+        {"task": "drawer-close-v3", "decision": "subspace", "success": 0.9, "env_steps": 1000,
+         "num_groups_before": 3, "num_groups_after": 3,
+         "old_task_success": {"reach-v3": 1.0, "door-open-v3": 0.8}},
+        {"task": "window-open-v3", "decision": "grown", "success": 0.7, "env_steps": 2000,
+         "num_groups_before": 3, "num_groups_after": 4,
+         "old_task_success": {"reach-v3": 0.9, "door-open-v3": 0.8, "drawer-close-v3": 0.6}},
+    ]
+    (tmp_path / "extension.json").write_text(json.dumps({"stages": stages}))
+    rc, _, _ = analyze(capsys, "--continual", str(tmp_path / "extension.json"))
+    assert rc == 0
+    table = pd.read_csv(tmp_path / "analysis" / "forgetting.csv", index_col=0)
+    assert list(table.columns) == ["reach-v3", "door-open-v3", "drawer-close-v3", "window-open-v3"]
+    assert table.loc["window-open-v3"].tolist() == [90.0, 80.0, 60.0, 70.0]
+    del stages[1]["old_task_success"]
+    (tmp_path / "extension.json").write_text(json.dumps({"stages": stages}))
+    rc, _, err = analyze(capsys, "--continual", str(tmp_path))
+    one_line_error(rc, err, "no 'forgetting_matrix', and stages[1] has no 'old_task_success'")
+
+
+@pytest.mark.parametrize(("drop", "message"), [
+    ("k_after", "stages[1] has no 'num_groups_after' (or 'k_after')"),
+    ("forgetting_matrix.success", "forgetting_matrix has no 'success'"),
+])
+def test_continual_names_the_missing_key(tmp_path, capsys, drop, message):
+    report = json.loads(json.dumps(EXTENSION))
+    if drop == "k_after":
+        del report["stages"][1]["k_after"]
+    else:
+        del report["forgetting_matrix"]["success"]
+    (tmp_path / "extension.json").write_text(json.dumps(report))
+    rc, _, err = analyze(capsys, "--continual", str(tmp_path))
+    one_line_error(rc, err, message)
+
+
+def test_help_documents_every_flag(capsys):
+    from paco.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices["analyze"]
+    text = sub.format_help()
+    for action in sub._actions:
+        assert action.help, action.option_strings
+        for flag in action.option_strings:
+            assert flag in text
+    for flag in ("--pca", "--heatmap", "--tables", "--curves", "--continual", "--paper", "--video",
+                 "--all", "--out", "--checkpoint", "--runs", "--at-steps"):
+        assert flag in text
+    assert "ddof=1" in text and "./paco-paper/" in text
