@@ -12,8 +12,10 @@ input (W is then the fixed identity).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -23,6 +25,10 @@ from paco.config import AgentConfig
 from paco.nn import CompositionalMLP, OneHotMLP
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+SMALL_WORK = 1 << 22
+"""Multiply-adds per layer (samples × widest layer²) up to which `MultiTaskSAC.act` and
+`MultiTaskSAC.update` run their CPU ops on one thread: such ops are too small to gain from
+more, and on a busy machine every parallel region can wait milliseconds for a core."""
 
 
 def build_network(cfg: AgentConfig, num_tasks: int, in_dim: int, out_dim: int) -> nn.Module:
@@ -70,6 +76,33 @@ class TwinCritic(nn.Module):
         return self.q1(x, w).squeeze(-1), self.q2(x, w).squeeze(-1)
 
 
+@contextlib.contextmanager
+def _one_thread() -> Iterator[None]:
+    """torch's CPU ops on one thread inside the block."""
+    threads = torch.get_num_threads()
+    if threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@contextlib.contextmanager
+def _frozen(module: nn.Module) -> Iterator[None]:
+    """Parameters that do not require grad inside the block, as they were after it."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
 class MultiTaskSAC(nn.Module):
     """The agent: networks, composition table W, per-task temperatures, and the update."""
 
@@ -106,7 +139,9 @@ class MultiTaskSAC(nn.Module):
 
         def adam(params, lr):
             params = [p for p in params if p.requires_grad]
-            return torch.optim.Adam(params, lr=lr) if params else None
+            # fused: one kernel per step instead of ~10 per tensor; PaCo holds K times the
+            # parameters of a plain MLP, so its Adam is memory-bound and this matters.
+            return torch.optim.Adam(params, lr=lr, fused=True) if params else None
 
         self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
         self.critic_opt = adam(self.critic.parameters(), cfg.critic_lr)
@@ -123,12 +158,23 @@ class MultiTaskSAC(nn.Module):
         }
         return {k: v for k, v in named.items() if v is not None}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: Tensor, deterministic: bool = False) -> Tensor:
-        """Actions ``(T, B, A)`` for observations ``(T, B, obs_dim)``, one row per task."""
-        if deterministic:
-            return self.actor.deterministic(obs, self.composition)
-        return self.actor.sample(obs, self.composition)[0]
+        """Actions ``(T, B, A)`` for observations ``(T, B, obs_dim)``, one row per task.
+
+        The same draw as ``actor.sample`` (or ``actor.deterministic``), without its log-prob.
+        """
+        with self._threads_for(obs):
+            mean, log_std = self.actor(obs, self.composition)
+            if deterministic:
+                return torch.tanh(mean)
+            return torch.tanh(mean + log_std.exp() * torch.randn_like(mean))
+
+    def _threads_for(self, obs: Tensor) -> contextlib.AbstractContextManager[None]:
+        """One CPU thread for work up to `SMALL_WORK` per layer, else torch's setting."""
+        samples = obs.numel() // obs.shape[-1]
+        small = samples * max(self.cfg.hidden) ** 2 <= SMALL_WORK
+        return _one_thread() if small and obs.device.type == "cpu" else contextlib.nullcontext()
 
     def update(self, batch: dict[str, Tensor], loss_scale: Tensor | None = None) -> dict[str, Tensor]:
         """One SAC step on a batch grouped by task (every tensor leads with T, B).
@@ -137,6 +183,10 @@ class MultiTaskSAC(nn.Module):
         fault-injection hook for stability studies and is None in normal training.
         Returns detached per-task statistics.
         """
+        with self._threads_for(batch["obs"]):
+            return self._update(batch, loss_scale)
+
+    def _update(self, batch: dict[str, Tensor], loss_scale: Tensor | None) -> dict[str, Tensor]:
         w = self.composition
         obs, action, reward = batch["obs"], batch["action"], batch["reward"]
         next_obs, done = batch["next_obs"], batch["done"]
@@ -171,7 +221,8 @@ class MultiTaskSAC(nn.Module):
         self.critic_opt.step()
 
         new_action, log_prob = self.actor.sample(obs, w)
-        pq1, pq2 = self.critic(obs, new_action, w.detach())
+        with _frozen(self.critic):  # the actor loss needs dQ/da, not the critic's gradients
+            pq1, pq2 = self.critic(obs, new_action, w.detach())
         actor_terms = alpha[:, None] * log_prob - torch.min(pq1, pq2)
         actor_loss_t = actor_terms.detach().mean(1)
         actor_extreme = ~(actor_loss_t.abs() <= self.cfg.extreme_loss_threshold)
@@ -182,10 +233,12 @@ class MultiTaskSAC(nn.Module):
         entropy_gap = torch.where(keep_actor[:, None], log_prob.detach() + self.target_entropy, 0)
         alpha_loss = -(self.log_alpha[:, None] * entropy_gap).sum() / n_keep_actor
 
-        self.actor_opt.zero_grad(set_to_none=True)
+        if self.actor_opt is not None:  # None when paco extend freezes the whole actor
+            self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
         (actor_loss + alpha_loss).backward()
-        self.actor_opt.step()
+        if self.actor_opt is not None:
+            self.actor_opt.step()
         self.alpha_opt.step()
         if self.composition_opt is not None:
             self.composition_opt.step()
@@ -222,3 +275,47 @@ class MultiTaskSAC(nn.Module):
         for key in ("exp_avg", "exp_avg_sq"):
             if key in state:
                 state[key].masked_fill_(reset, 0.0)
+
+
+class GraphedUpdate:
+    """Opt-in: ``agent.update`` replayed from a captured CUDA graph, on static batch tensors.
+
+    One replay launches the whole update (critics, actor, α, W, target, resets) at once,
+    which is what a small-batch update on a GPU needs; the update has no host sync, so it
+    can be captured. ``__call__(batch)`` copies the batch into the static tensors and
+    replays; the returned statistics are static tensors too, overwritten by the next call.
+    The Adam optimisers are made ``capturable`` (step counts on the GPU). No ``loss_scale``.
+    With ``capture=False`` (any device) the same copy-in path calls the eager update, which
+    is how the wrapper is tested without a GPU.
+    """
+
+    def __init__(self, agent: MultiTaskSAC, example: dict[str, Tensor], capture: bool = True,
+                 warmup: int = 3) -> None:
+        self.agent = agent
+        self.static = {k: v.clone() for k, v in example.items()}
+        self.graph: torch.cuda.CUDAGraph | None = None
+        if not capture:
+            return
+        for opt in agent.optimizers().values():
+            for group in opt.param_groups:
+                group["capturable"] = True
+            for state in opt.state.values():
+                if "step" in state:
+                    state["step"] = state["step"].to(example["obs"].device, torch.float32)
+        stream = torch.cuda.Stream()
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):
+            for _ in range(warmup):
+                agent.update(self.static)
+        torch.cuda.current_stream().wait_stream(stream)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.out = agent.update(self.static)
+
+    def __call__(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        for k, v in batch.items():
+            self.static[k].copy_(v)
+        if self.graph is None:
+            return self.agent.update(self.static)
+        self.graph.replay()
+        return self.out

@@ -7,6 +7,9 @@ task, ``(T, B, ...)``, ready for the compositional layers. No Python loop over t
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -38,11 +41,23 @@ class TaskReplayBuffer:
             k: torch.zeros((num_tasks, capacity_per_task, *s), device=self.device)
             for k, s in shapes.items()
         }
+        self._widths = [math.prod(s) for s in shapes.values()]
         self.pos = 0
         self.size = 0
 
-    def add(self, **transition: Tensor) -> None:
-        """Store one transition per task; each field leads with T."""
+    def add(self, **transition: Tensor | np.ndarray) -> None:
+        """Store one transition per task; each field leads with T.
+
+        NumPy fields (what the trainer passes) are packed into one array first, so that a
+        step costs one host-to-device copy rather than one per field.
+        """
+        if all(isinstance(transition[k], np.ndarray) for k in FIELDS):
+            t = self.num_tasks
+            packed = np.concatenate(
+                [np.asarray(transition[k], np.float32).reshape(t, -1) for k in FIELDS], axis=1)
+            parts = torch.from_numpy(packed).to(self.device).split(self._widths, dim=1)
+            transition = {k: part.reshape(t, *self.data[k].shape[2:])
+                          for k, part in zip(FIELDS, parts, strict=True)}
         for k in FIELDS:
             self.data[k][:, self.pos] = torch.as_tensor(
                 transition[k], dtype=torch.float32, device=self.device

@@ -15,6 +15,14 @@ import torch
 from torch import Tensor, nn
 
 
+def _ordered_sum(w: Tensor, groups: Tensor) -> Tensor:
+    """Σ_k w[:, k] · groups[k], added in group order, for w ``(L, K)`` and groups ``(K, n)``."""
+    out = w[:, :1] * groups[0]
+    for k in range(1, w.shape[1]):
+        out = out + w[:, k : k + 1] * groups[k]
+    return out
+
+
 class CompositionalLinear(nn.Module):
     """A Linear layer whose weight and bias are a w-weighted sum of K parameter groups.
 
@@ -50,9 +58,18 @@ class CompositionalLinear(nn.Module):
             self.bias.copy_(first_b.expand_as(self.bias))
 
     def compose(self, w: Tensor) -> tuple[Tensor, Tensor]:
-        """Per-task weight ``(L, in, out)`` and bias ``(L, out)`` for w of shape ``(L, K)``."""
-        weight = (w @ self.weight.flatten(1)).view(-1, self.in_features, self.out_features)
-        return weight, w @ self.bias
+        """Per-task weight ``(L, in, out)`` and bias ``(L, out)`` for w of shape ``(L, K)``.
+
+        Training composes with one matmul. Acting (inference mode) adds the groups one by one
+        in group order instead, so that groups appended with zero weight by ``paco extend``
+        leave every old task's actions bit-identical; a matmul may sum in another order.
+        """
+        flat = self.weight.flatten(1)
+        if torch.is_inference_mode_enabled():
+            weight, bias = _ordered_sum(w, flat), _ordered_sum(w, self.bias)
+        else:
+            weight, bias = w @ flat, w @ self.bias
+        return weight.view(-1, self.in_features, self.out_features), bias
 
     def forward(self, x: Tensor, w: Tensor) -> Tensor:
         k = self.num_groups
@@ -65,11 +82,11 @@ class CompositionalLinear(nn.Module):
             )
         if x.shape[-1] != self.in_features:
             raise ValueError(f"x must end in in_features={self.in_features}, got {x.shape[-1]}")
-        lead = w.shape[:-1]
+        lead, batch = w.shape[:-1], x.shape[-2]
         weight, bias = self.compose(w.reshape(-1, k))
-        flat_x = x.reshape(weight.shape[0], x.shape[-2], self.in_features)
+        flat_x = x.reshape(weight.shape[0], batch, self.in_features)
         y = torch.baddbmm(bias.unsqueeze(1), flat_x, weight)
-        return y.view(*lead, x.shape[-2], self.out_features)
+        return y.view(*lead, batch, self.out_features)
 
     def extra_repr(self) -> str:
         return f"in={self.in_features}, out={self.out_features}, K={self.num_groups}"

@@ -65,7 +65,7 @@ class Policy:
             raise PacoError(f"task {name} is not in this checkpoint; it has {', '.join(self.tasks)}")
         return self.tasks.index(name)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: np.ndarray, task: str | int, deterministic: bool = True) -> np.ndarray:
         """Actions ``(B, 4)`` for Meta-World observations ``(B, 39)`` of one task."""
         obs = np.asarray(obs, dtype=np.float32)

@@ -122,13 +122,13 @@ class _StopFlag:
               "(press Ctrl-C again to exit at once)", file=sys.stderr)
 
 
-def _seed_everything(seed: int) -> np.random.Generator:
+def seed_everything(seed: int) -> np.random.Generator:
     random.seed(seed)
     torch.manual_seed(seed)
     return np.random.default_rng(seed)
 
 
-def _rng_state(np_rng: np.random.Generator) -> dict[str, Any]:
+def rng_state(np_rng: np.random.Generator) -> dict[str, Any]:
     return {
         "torch": torch.get_rng_state(),
         "numpy": json.dumps(np_rng.bit_generator.state),
@@ -254,7 +254,7 @@ def train(
     tasks = list(task_list(config.env))
     num_tasks = len(tasks)
     device = resolve_device(config.device)
-    np_rng = _seed_everything(config.seed)
+    np_rng = seed_everything(config.seed)
 
     agent = MultiTaskSAC(config.agent, num_tasks, OBS_DIM, ACTION_DIM)
     capacity = max(1, config.buffer_size // num_tasks)
@@ -315,7 +315,7 @@ def train(
             "updates": updates,
             "agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
             "optimizers": {k: _to_cpu(o.state_dict()) for k, o in agent.optimizers().items()},
-            "rng": _rng_state(np_rng),
+            "rng": rng_state(np_rng),
         }
         if config.save_buffer:
             payload["buffer"] = _to_cpu(buffer.state_dict())

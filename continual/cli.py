@@ -1,0 +1,81 @@
+"""``paco extend``: the command line. Heavy imports wait until `run`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from continual.options import SEARCHES, SEQUENCES, ExtendOptions, validate
+from paco.errors import PacoError
+
+_DEFAULTS = ExtendOptions()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.description = (
+        "Learn new tasks on top of a trained PaCo checkpoint, one stage per task. Each stage\n"
+        "scores the subspace's own points (every old task's w, and their mean), searches for a\n"
+        "new w with Φ frozen, and when no point reaches --threshold, adds --grow-groups new\n"
+        "parameter groups that only the new task uses. The old tasks keep their groups and w,\n"
+        "and the report checks that their actions did not change. The old checkpoint is only\n"
+        "read."
+    )
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--new-task", action="append", metavar="TASK",
+                      help="a Meta-World task to learn (repeatable: learned in the given order)")
+    what.add_argument("--sequence", choices=sorted(SEQUENCES),
+                      help="a named task sequence: cw10 is Continual World's CW10 order")
+    p.add_argument("--checkpoint", type=Path,
+                   help="checkpoint file or run folder (default: newest under checkpoints/)")
+    p.add_argument("--out", type=Path,
+                   help="new run folder for the extended checkpoint (default: a new folder "
+                        "under checkpoints/); must not exist or be empty")
+    p.add_argument("--search", choices=SEARCHES, default=_DEFAULTS.search,
+                   help="subspace search: SAC on w_new only, or CMA-ES over w_new "
+                        f"(default: {_DEFAULTS.search})")
+    p.add_argument("--search-steps", type=int, default=_DEFAULTS.search_steps,
+                   help=f"env steps per task for the search (default: {_DEFAULTS.search_steps})")
+    p.add_argument("--threshold", type=float, default=_DEFAULTS.threshold,
+                   help="success in [0, 1] that counts as solved in the subspace "
+                        f"(default: {_DEFAULTS.threshold})")
+    p.add_argument("--grow-groups", type=int, default=_DEFAULTS.grow_groups,
+                   help="new groups per layer when the search fails; 0 never grows "
+                        f"(default: {_DEFAULTS.grow_groups})")
+    p.add_argument("--grow-steps", type=int, default=_DEFAULTS.grow_steps,
+                   help=f"SAC env steps after growth (default: {_DEFAULTS.grow_steps})")
+    p.add_argument("--eval-every", type=int, default=_DEFAULTS.eval_every,
+                   help=f"env steps between SAC evaluations (default: {_DEFAULTS.eval_every})")
+    p.add_argument("--eval-episodes", type=int,
+                   help="episodes per score and per success table (default: the checkpoint's)")
+    p.add_argument("--seed", type=int, default=_DEFAULTS.seed, help="seed of the extension")
+    p.add_argument("--reference", type=Path, action="append", default=[], metavar="RUN_DIR",
+                   help="a from-scratch single-task `paco train` run of a new task, for forward "
+                        "transfer (repeatable, one per task)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from continual.extend import default_out, extend, load_base, new_task_list
+    from continual.report import format_report, reference_curve
+    from paco.checkpoint import DEFAULT_ROOT, latest_run, resolve_checkpoint
+
+    opts = validate(ExtendOptions(
+        search=args.search, search_steps=args.search_steps, threshold=args.threshold,
+        grow_groups=args.grow_groups, grow_steps=args.grow_steps, eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes, seed=args.seed, progress=not args.no_progress,
+    ))
+    file = resolve_checkpoint(args.checkpoint or latest_run())
+    print(f"checkpoint: {file}", flush=True)
+    base = load_base(file)
+    tasks = new_task_list(list(SEQUENCES[args.sequence]) if args.sequence else args.new_task, base)
+    references = dict(reference_curve(r) for r in args.reference)
+    for task in references:
+        if task not in tasks:
+            raise PacoError(f"a --reference run trains {task}, which is not one of the new tasks")
+    out = args.out or default_out(base, tasks, opts.seed, DEFAULT_ROOT)
+    print(f"output: {out}", flush=True)
+    record = extend(base, tasks, out, opts, references)
+    print()
+    print(format_report(record))
+    return 0

@@ -1,0 +1,356 @@
+"""``paco extend``: learn new tasks, one stage each, on top of a trained checkpoint.
+
+The old checkpoint is only read. The result is a new run folder that ``paco.load``,
+``paco eval``, ``paco analyze`` and a further ``paco extend`` read like a trained one:
+
+- ``config.json``: as ``paco train`` writes it, for the old tasks plus the new ones;
+- ``checkpoints/step_<n>.ckpt``: the extended agent after the latest stage;
+- ``extension.json``: every stage's decision, curves and checks, and the forgetting matrix.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from continual.options import EVAL_SEED, ExtendOptions
+from continual.report import Curve, forward_transfer
+from continual.sac import TaskLearner
+from continual.scoring import Scorer
+from continual.stage import StageOutcome, learn_task
+from paco.agent import MultiTaskSAC
+from paco.checkpoint import (
+    CONFIG_FILE,
+    atomic_write_json,
+    checkpoint_name,
+    run_checkpoints,
+    save_checkpoint,
+)
+from paco.config import TrainConfig, from_dict, to_dict
+from paco.envs import make_vector_env, metaworld_settings, resolve_tasks, short_name
+from paco.errors import PacoError
+from paco.evaluate import evaluate
+from paco.policy import agent_from_checkpoint, load_checkpoint
+from paco.train import rng_state, seed_everything, versions
+
+REPORT_FILE = "extension.json"
+SCORE_SEED = 2_000_003
+"""Offset of the reset seed of the scoring episodes (kept apart from the success tables')."""
+
+
+@dataclass
+class Base:
+    """The checkpoint being extended."""
+
+    file: Path
+    ckpt: dict[str, Any]
+    config: TrainConfig
+    agent: MultiTaskSAC
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.ckpt["tasks"])
+
+
+def load_base(path: Path) -> Base:
+    """Load a checkpoint to extend; mtsac and mismatched checkpoints are one-line errors."""
+    ckpt, file = load_checkpoint(path)
+    try:
+        config = from_dict(ckpt["config"])
+    except (KeyError, TypeError):
+        raise PacoError(f"{file} has no readable config; it was not written by paco train") from None
+    if config.agent.variant == "mtsac":
+        raise PacoError(f"{file} is a mtsac checkpoint (one plain MLP, no parameter groups); "
+                        "paco extend needs a compositional one (variant paco, maskout or vanilla)")
+    return Base(file, ckpt, config, agent_from_checkpoint(ckpt, file))
+
+
+def new_task_list(names: list[str], base: Base) -> list[str]:
+    """Resolve the new tasks; a task the checkpoint already has is an error."""
+    tasks = list(resolve_tasks(names))
+    for task in tasks:
+        if task in base.tasks:
+            raise PacoError(f"{task} is already in {base.file} (its tasks: {', '.join(base.tasks)}); "
+                            f"to measure it, run `paco eval --checkpoint {base.file}`")
+    return tasks
+
+
+def base_run_dir(file: Path) -> Path | None:
+    """The run folder a checkpoint file belongs to, if it is in one."""
+    run = file.parent.parent
+    return run if file.parent.name == "checkpoints" and (run / CONFIG_FILE).exists() else None
+
+
+def default_out(base: Base, tasks: list[str], seed: int, root: Path) -> Path:
+    run = base_run_dir(base.file)
+    name = run.name if run else base.file.stem
+    what = short_name(tasks[0]) + (f"+{len(tasks) - 1}" if len(tasks) > 1 else "")
+    return root / f"extend-{name}-{what}-s{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def prepare_out(out: Path, base: Base) -> None:
+    """Create the output folder; refuse a non-empty one, or one inside the old run."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise PacoError(f"--out {out} already exists and is not empty; pick a new folder")
+    run = base_run_dir(base.file)
+    if run is not None:
+        r, o = run.resolve(), out.resolve()
+        if o == r or r in o.parents:
+            raise PacoError(f"--out {out} is inside the checkpoint's run folder {run}; "
+                            "paco extend never writes there")
+    try:
+        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise PacoError(f"cannot create --out {out}: {e.strerror}") from None
+
+
+def success_table(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str],
+                  episodes: int) -> tuple[np.ndarray, torch.Tensor]:
+    """Per-task success, as ``paco eval --seed 12345`` measures it, and the observations the
+    policies visited, (T, steps, 39): the probe for the next stage's forgetting check."""
+    envs = make_vector_env(tasks, config.env, config.seed)
+    seen: list[torch.Tensor] = []
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(obs, dtype=torch.float32)[:, None]
+        seen.append(x)
+        return agent.act(x, deterministic=True)[:, 0].numpy()
+
+    success = evaluate(policy, envs, episodes, EVAL_SEED)
+    envs.close()
+    return success, torch.cat(seen, dim=1)
+
+
+@torch.inference_mode()
+def action_drift(old: MultiTaskSAC, new: MultiTaskSAC, probe: torch.Tensor) -> dict[str, float]:
+    """Largest |difference| between old and new deterministic actions of the old tasks, per
+    path a policy acts through (they run different kernels):
+
+    - ``all_tasks_batch``: every task at once on all probe observations (training batches);
+    - ``all_tasks_step``: every task at once on one observation each (stepping the envs, as
+      ``paco train``, ``paco eval`` and the search do);
+    - ``one_task_batch`` and ``one_task_step``: one task on many observations, or on one
+      (``paco.load(...).act``).
+    """
+    t = old.num_tasks
+    w_old, w_new = old.composition, new.composition[:t]
+
+    def gap(a: torch.Tensor, b: torch.Tensor) -> float:
+        return float((a - b).abs().max())
+
+    def all_tasks(x: torch.Tensor) -> float:
+        return gap(old.act(x, deterministic=True),
+                   new.act(torch.cat([x, x[:1]]), deterministic=True)[:t])
+
+    def one_task(i: int, x: torch.Tensor) -> float:
+        return gap(old.actor.deterministic(x, w_old[i]), new.actor.deterministic(x, w_new[i]))
+
+    steps = range(probe.shape[1])
+    return {
+        "all_tasks_batch": all_tasks(probe),
+        "all_tasks_step": max(all_tasks(probe[:, j:j + 1]) for j in steps),
+        "one_task_batch": max(one_task(i, probe[i]) for i in range(t)),
+        "one_task_step": max(one_task(i, probe[i, j:j + 1]) for i in range(t) for j in steps),
+    }
+
+
+def _old_tasks_check(old: MultiTaskSAC, new: MultiTaskSAC, tasks: list[str], before: np.ndarray,
+                     after: np.ndarray, probe: torch.Tensor) -> dict[str, Any]:
+    """The forgetting check of a stage: action drift per path, and success before and after."""
+    drift = action_drift(old, new, probe)
+    return {
+        "success_before": dict(zip(tasks, map(float, before), strict=True)),
+        "success_after": dict(zip(tasks, map(float, after[: len(tasks)]), strict=True)),
+        "action_diff_by_path": drift,
+        "max_abs_action_diff": max(drift.values()),
+        "probe_observations": int(probe.shape[0] * probe.shape[1]),
+    }
+
+
+def _transfer_summary(stages: list[dict[str, Any]]) -> dict[str, Any]:
+    """Forward transfer per task (None where no reference was given) and their mean."""
+    values = [s["forward_transfer"] for s in stages if s.get("forward_transfer") is not None]
+    return {"per_task": {s["task"]: s.get("forward_transfer") for s in stages},
+            "mean": float(np.mean(values)) if values else None}
+
+
+def _stage_curve(outcome: StageOutcome) -> Curve:
+    points = outcome.found.curve + (outcome.growth.curve if outcome.growth else [])
+    return [(p["steps"], p["success"]) for p in points]
+
+
+def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episodes: int,
+                  k_before: int, eval_steps: int) -> dict[str, Any]:
+    found, growth = outcome.found, outcome.growth
+    record: dict[str, Any] = {
+        "task": task,
+        "decision": outcome.decision,
+        "threshold": opts.threshold,
+        "k_before": k_before,
+        "k_after": int(outcome.agent.composition.shape[1]),
+        "search": {
+            "strategy": opts.search,
+            "candidates": found.candidates,
+            "curve": found.curve,
+            "steps": found.steps,
+            "updates": found.updates,
+            "best": {**found.score.as_dict(), "w": found.w.tolist()},
+            "diverged_at": found.diverged_at,
+            **found.stats,
+        },
+        "growth": None,
+        "search_success": found.score.success,
+        "episodes": episodes,
+        "steps": outcome.steps,
+        "updates": outcome.updates,
+        "eval_steps": eval_steps,
+    }
+    if growth is not None:
+        record["growth"] = {
+            "groups": opts.grow_groups,
+            "curve": growth.curve,
+            "steps": growth.steps,
+            "updates": growth.updates,
+            "best": growth.score.as_dict(),
+            "diverged_at": growth.diverged_at,
+        }
+    return record
+
+
+def checkpoint_payload(agent: MultiTaskSAC, config: TrainConfig, env_steps: int, updates: int,
+                       np_rng: np.random.Generator) -> dict[str, Any]:
+    """A checkpoint with the keys ``paco train`` writes (optimiser state starts afresh)."""
+    return {
+        "format": 1,
+        "tasks": list(config.env.tasks),
+        "config": to_dict(config),
+        "versions": versions(),
+        "env_steps": env_steps,
+        "updates": updates,
+        "agent": {k: v.detach().cpu().clone() for k, v in agent.state_dict().items()},
+        "optimizers": {k: o.state_dict() for k, o in agent.optimizers().items()},
+        "rng": rng_state(np_rng),
+    }
+
+
+def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base: Base,
+               record: dict[str, Any]) -> None:
+    """Write the latest stage's checkpoint (replacing the previous one), config.json and
+    extension.json."""
+    path = out / "checkpoints" / checkpoint_name(payload["env_steps"])
+    save_checkpoint(path, payload)
+    for old in run_checkpoints(out):
+        if old != path:
+            old.unlink()
+    atomic_write_json(out / CONFIG_FILE, {
+        "config": to_dict(config),
+        "tasks": list(config.env.tasks),
+        "seed": config.seed,
+        "versions": versions(),
+        "metaworld": metaworld_settings(config.env),
+        "device": "cpu",
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "extended_from": str(base.file),
+    })
+    record["checkpoint"] = str(path)
+    atomic_write_json(out / REPORT_FILE, record)
+
+
+def _learn_stage(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], task: str,
+                 opts: ExtendOptions, index: int, count: int,
+                 sizes: tuple[int, int, int]) -> tuple[StageOutcome, int]:
+    """Run `learn_task` with its scorer, SAC envs and progress bar, and close them after.
+
+    Returns the outcome and the env steps spent on evaluations (CMA-ES rollouts are the
+    search itself and count as learning steps).
+    """
+    capacity, batch, budget = sizes
+    episodes = opts.eval_episodes or config.eval_episodes
+    scorer = Scorer(task, config.env, config.seed, episodes, opts.seed + SCORE_SEED + index)
+    learners: list[TaskLearner] = []
+
+    def make_learner() -> TaskLearner:
+        learners.append(TaskLearner(task, config.env, config.seed, capacity, batch,
+                                    config.exploration_steps, opts.seed * 7919 + index))
+        return learners[-1]
+
+    bar = tqdm(total=budget, unit="step", unit_scale=True, dynamic_ncols=True,
+               disable=not opts.progress, file=sys.stderr, mininterval=1.0,
+               desc=f"[{index + 1}/{count}] {short_name(task)}")
+    try:
+        outcome = learn_task(agent, tasks, replace(opts, seed=opts.seed + index), scorer,
+                             make_learner, bar)
+    finally:
+        bar.total = bar.n  # a search that ends early ends the bar at 100%
+        bar.close()
+        scorer.close()
+        for learner in learners:
+            learner.close()
+    cmaes_rollouts = outcome.found.steps if opts.search == "cmaes" else 0
+    return outcome, scorer.env_steps - cmaes_rollouts
+
+
+def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
+           references: dict[str, Curve] | None = None) -> dict[str, Any]:
+    """Learn ``new_tasks`` one after another and write the run folder ``out``.
+
+    Returns the extension record (what ``extension.json`` holds).
+    """
+    references = references or {}
+    prepare_out(out, base)
+    np_rng = seed_everything(opts.seed)
+    agent, config, tasks = base.agent, base.config, base.tasks
+    episodes = opts.eval_episodes or config.eval_episodes
+    batch = max(1, config.agent.batch_size // len(tasks))
+    budget = opts.search_steps + (opts.grow_steps if opts.grow_groups else 0)
+    capacity = max(1, min(config.buffer_size // len(tasks), budget))
+    all_tasks = tasks + new_tasks
+
+    success, probe = success_table(agent, config, tasks, episodes)
+    matrix_rows = [[*map(float, success), *([None] * len(new_tasks))]]
+    record: dict[str, Any] = {
+        "base_checkpoint": str(base.file),
+        "base_tasks": tasks,
+        "new_tasks": new_tasks,
+        "options": asdict(opts),
+        "eval_seed": EVAL_SEED,
+        "stages": [],
+        "forgetting_matrix": {"tasks": all_tasks, "stages": ["base"], "success": matrix_rows},
+        "report": str(out / REPORT_FILE),
+    }
+    env_steps, updates = int(base.ckpt["env_steps"]), int(base.ckpt["updates"])
+    for i, task in enumerate(new_tasks):
+        start = time.time()
+        k_before = int(agent.composition.shape[1])
+        outcome, eval_steps = _learn_stage(agent, config, tasks, task, opts, i, len(new_tasks),
+                                           (capacity, batch, budget))
+
+        new_config = replace(config, env=replace(config.env, tasks=tuple(tasks + [task])),
+                             agent=outcome.agent.cfg)
+        after, next_probe = success_table(outcome.agent, new_config, tasks + [task], episodes)
+        stage = _stage_record(task, outcome, opts, episodes, k_before, eval_steps)
+        stage["success"] = float(after[-1])
+        stage["old_tasks"] = _old_tasks_check(agent, outcome.agent, tasks, success, after, probe)
+        if task in references and budget > 0:
+            stage["forward_transfer"] = forward_transfer(_stage_curve(outcome),
+                                                         references[task], budget)
+        stage["wall_time_s"] = round(time.time() - start, 1)
+        record["stages"].append(stage)
+        matrix_rows.append([*map(float, after), *([None] * (len(new_tasks) - i - 1))])
+        record["forgetting_matrix"]["stages"].append(task)
+        if references:
+            record["forward_transfer"] = _transfer_summary(record["stages"])
+
+        env_steps, updates = env_steps + outcome.steps, updates + outcome.updates
+        agent, config, tasks, success, probe = (outcome.agent, new_config, tasks + [task],
+                                                after, next_probe)
+        payload = checkpoint_payload(agent, config, env_steps, updates, np_rng)
+        _write_run(out, payload, config, base, record)
+    return record

@@ -1,0 +1,62 @@
+"""The settings of ``paco extend`` and the named task sequences (cheap to import)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from paco.errors import PacoError
+
+SEARCHES = ("gradient", "cmaes")
+
+SEQUENCES: dict[str, tuple[str, ...]] = {
+    # Continual World CW10, in its order.
+    "cw10": (
+        "hammer-v3", "push-wall-v3", "faucet-close-v3", "push-back-v3", "stick-pull-v3",
+        "handle-press-side-v3", "push-v3", "shelf-place-v3", "window-close-v3",
+        "peg-unplug-side-v3",
+    ),
+}
+
+EVAL_SEED = 12345
+"""Seed of the per-task success tables; ``paco eval`` uses the same one by default, so
+``paco eval --checkpoint OUT --episodes E`` reproduces them."""
+
+
+@dataclass(frozen=True)
+class ExtendOptions:
+    """How each new task is learned (one stage per task)."""
+
+    search: str = "gradient"
+    """``gradient`` (SAC training w_new only) or ``cmaes`` (evolution strategy over w_new)."""
+    search_steps: int = 20_000
+    """Env steps the search may spend on the new task (SAC steps, or CMA-ES rollouts)."""
+    threshold: float = 0.8
+    """Success that counts as solved in the subspace."""
+    grow_groups: int = 1
+    """New parameter groups per layer when the search fails; 0 never grows."""
+    grow_steps: int = 100_000
+    """SAC env steps for the new groups after growth."""
+    eval_every: int = 5_000
+    """Env steps between SAC evaluations of the new task."""
+    eval_episodes: int | None = None
+    """Episodes per score and per success table (None: the checkpoint's eval_episodes)."""
+    seed: int = 0
+    progress: bool = True
+
+
+def validate(o: ExtendOptions) -> ExtendOptions:
+    """Reject settings that cannot work, with one line naming the option."""
+    checks = [
+        (o.search in SEARCHES, f"--search must be one of {', '.join(SEARCHES)}"),
+        (0.0 <= o.threshold <= 1.0, f"--threshold must be in [0, 1], got {o.threshold:g}"),
+        (o.search_steps >= 0, "--search-steps must be >= 0"),
+        (0 <= o.grow_groups <= 1024, "--grow-groups must be in [0, 1024]"),
+        (o.grow_steps >= 0, "--grow-steps must be >= 0"),
+        (o.eval_every >= 1, "--eval-every must be >= 1"),
+        (o.eval_episodes is None or o.eval_episodes >= 1, "--eval-episodes must be >= 1"),
+        (0 <= o.seed < 2**31, "--seed must be in [0, 2**31)"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise PacoError(message)
+    return o

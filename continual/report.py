@@ -1,0 +1,120 @@
+"""Forward transfer (Continual World's definition) and the text report of an extension."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+from paco.checkpoint import CONFIG_FILE, METRICS_FILE
+from paco.envs import resolve_task
+from paco.errors import PacoError
+
+Curve = list[tuple[float, float]]
+"""(env steps on the task, success) points, in step order."""
+
+
+def auc(curve: Curve, budget: float) -> float:
+    """Area under a success curve over [0, budget], divided by budget.
+
+    Linear between points, flat after the last point, cut at the budget. A curve that does
+    not start at step 0 starts from success 0 there (a policy trained from scratch).
+    """
+    if budget <= 0:
+        raise ValueError("budget must be > 0")
+    points = sorted(curve, key=lambda p: p[0])
+    if not points or points[0][0] > 0:
+        points.insert(0, (0.0, 0.0))
+    if points[-1][0] < budget:
+        points.append((budget, points[-1][1]))
+    area = 0.0
+    for (x0, y0), (x1, y1) in zip(points[:-1], points[1:], strict=True):
+        if x0 >= budget:
+            break
+        if x1 > budget:  # cut the last segment at the budget
+            y1 = y0 + (y1 - y0) * (budget - x0) / (x1 - x0)
+            x1 = budget
+        area += (x1 - x0) * (y0 + y1) / 2
+    return area / budget
+
+
+def forward_transfer(curve: Curve, reference: Curve, budget: float) -> float | None:
+    """(AUC - AUC_ref) / (1 - AUC_ref); None when the reference is perfect from the start."""
+    ref = auc(reference, budget)
+    if ref >= 1.0:
+        return None
+    return (auc(curve, budget) - ref) / (1.0 - ref)
+
+
+def reference_curve(run_dir: Path) -> tuple[str, Curve]:
+    """The task and success curve of a from-scratch single-task ``paco train`` run."""
+    try:
+        saved = json.loads((run_dir / CONFIG_FILE).read_text())
+        with open(run_dir / METRICS_FILE, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, ValueError) as e:
+        raise PacoError(f"--reference {run_dir} is not a readable paco run folder: {e}") from None
+    tasks = saved.get("tasks", [])
+    if len(tasks) != 1:
+        raise PacoError(f"--reference {run_dir} trains {len(tasks)} tasks; it must train exactly "
+                        "one (the new task, from scratch)")
+    task = resolve_task(tasks[0], notify=False)
+    column = f"success_{task}"
+    if not rows or column not in rows[0]:
+        raise PacoError(f"--reference {run_dir} has no evaluations of {task} in {METRICS_FILE}")
+    return task, [(float(r["env_steps"]), float(r[column])) for r in rows]
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.2f}"
+
+
+def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
+    """The lines of the report for one stage."""
+    decision = {
+        "subspace": "solved in the subspace (Φ unchanged)",
+        "grown": f"grown: Φ got {stage['k_after'] - stage['k_before']} new group(s) per layer",
+        "subspace-below-threshold": "kept in the subspace below the threshold (--grow-groups 0)",
+    }[stage["decision"]]
+    found = stage["search"]
+    chosen = next(c["name"] for c in found["candidates"] if c["chosen"])
+    old = stage["old_tasks"]
+    lines = [
+        f"stage {index}/{count}: {stage['task']}",
+        f"  decision:     {decision}",
+        f"  search:       {found['strategy']}, best success {found['best']['success']:.2f} "
+        f"(threshold {stage['threshold']:.2f}) after {found['steps']} steps; "
+        f"best candidate: {chosen}",
+    ]
+    if stage["growth"]:
+        g = stage["growth"]
+        lines.append(f"  growth:       {g['steps']} SAC steps, best success {g['best']['success']:.2f}")
+    lines += [
+        f"  new task:     success {stage['success']:.2f} as `paco eval` measures it "
+        f"({stage['episodes']} episodes, on goals the search never scored)",
+        f"  env steps:    {stage['steps']} learning + {stage['eval_steps']} in evaluations",
+        f"  K:            {stage['k_before']} -> {stage['k_after']}",
+        f"  forgetting:   max |Δaction| on the old tasks = {old['max_abs_action_diff']:g} "
+        f"({old['probe_observations']} probe observations; "
+        + ", ".join(f"{k} {v:g}" for k, v in old["action_diff_by_path"].items()) + ")",
+    ]
+    for task, before in old["success_before"].items():
+        lines.append(f"    {task:<28} success {before:.2f} -> {old['success_after'][task]:.2f}")
+    if "forward_transfer" in stage:
+        lines.append(f"  forward transfer: {_pct(stage['forward_transfer'])}")
+    lines.append(f"  wall time:    {stage['wall_time_s'] / 60:.1f} min")
+    return "\n".join(lines)
+
+
+def format_report(record: dict[str, Any]) -> str:
+    """The whole report: every stage, then the forgetting summary and the output files."""
+    stages = record["stages"]
+    parts = [format_stage(s, i + 1, len(stages)) for i, s in enumerate(stages)]
+    drift = max((s["old_tasks"]["max_abs_action_diff"] for s in stages), default=0.0)
+    summary = [f"forgetting over all stages: max |Δaction| = {drift:g}"]
+    if record.get("forward_transfer"):
+        summary.append(f"mean forward transfer: {_pct(record['forward_transfer']['mean'])}")
+    summary += [f"extended checkpoint: {record['checkpoint']}",
+                f"report: {record['report']}"]
+    return "\n\n".join(parts) + "\n\n" + "\n".join(summary)

@@ -1,0 +1,112 @@
+"""Scoring compositional vectors on the new task by real rollouts, and the decision rules.
+
+A point w is scored by deterministic episodes of the policy θ = Φ w. Every score of a stage
+replays the same episodes (same goals, same resets), so scores are comparable across
+candidates, CMA-ES generations and SAC evaluations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor
+
+from paco.agent import Actor
+from paco.config import EnvConfig
+from paco.envs import make_vector_env, step_success
+
+
+@dataclass(frozen=True, order=True)
+class Score:
+    """Success fraction over the scoring episodes, and their mean return (the tie-breaker).
+
+    Scores compare by success first, then by return.
+    """
+
+    success: float
+    ret: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"success": self.success, "return": round(self.ret, 4)}
+
+
+def best_index(scores: list[Score]) -> int:
+    """The best point: highest success; on a tie, the higher mean return; then the earliest.
+
+    With zero success everywhere the return alone ranks the points, so the search still
+    moves towards the task and growth starts from the most promising point.
+    """
+    if not scores:
+        raise ValueError("no scores to choose from")
+    return max(range(len(scores)), key=lambda i: (scores[i], -i))
+
+
+def curve_point(steps: int, score: Score, w: Tensor) -> dict[str, Any]:
+    """One point of a search or growth curve, as stored in extension.json."""
+    return {"steps": steps, **score.as_dict(), "w": w.tolist()}
+
+
+def reaches(success: float, threshold: float) -> bool:
+    """The new task counts as solved when success >= threshold (so threshold 0 never grows)."""
+    return success >= threshold
+
+
+class Scorer:
+    """Scores many w at once on copies of one task, one env copy per w.
+
+    The copies are made with the run's seed, so their k-th episodes share a goal. Their goal
+    generators are rewound before every call, and every reset uses the same seed, so each
+    call replays the same ``episodes`` episodes. Those episodes skip the first ``episodes``
+    goals, which are the ones the success tables (and ``paco eval``) use, so the search never
+    sees the goals it is reported on. ``env_steps`` counts every step taken.
+    """
+
+    def __init__(self, task: str, env: EnvConfig, env_seed: int, episodes: int, reset_seed: int):
+        self.task = task
+        self.env_cfg = env
+        self.env_seed = env_seed
+        self.episodes = episodes
+        self.reset_seed = reset_seed
+        self.env_steps = 0
+        self._envs: dict[int, tuple[gym.vector.VectorEnv, Any]] = {}
+
+    def _copies(self, n: int) -> tuple[gym.vector.VectorEnv, Any]:
+        if n not in self._envs:
+            envs = make_vector_env([self.task] * n, self.env_cfg, self.env_seed)
+            for _ in range(self.episodes):  # each reset draws the next goal
+                envs.reset()
+            self._envs[n] = (envs, envs.call("get_checkpoint")[0])
+        return self._envs[n]
+
+    @torch.inference_mode()
+    def __call__(self, actor: Actor, ws: Tensor) -> list[Score]:
+        """Scores of the points ``ws`` (N, K), in order."""
+        n = ws.shape[0]
+        envs, start = self._copies(n)
+        envs.call("load_checkpoint", [start])
+        obs, _ = envs.reset(seed=[self.reset_seed] * n)
+        solved_total = np.zeros(n)
+        returns = np.zeros(n)
+        for _ in range(self.episodes):
+            solved = np.zeros(n, dtype=bool)
+            finished = np.zeros(n, dtype=bool)
+            while not finished.all():
+                x = torch.as_tensor(obs, dtype=torch.float32)[:, None]
+                action = actor.deterministic(x, ws)[:, 0].numpy()
+                obs, reward, terminated, truncated, info = envs.step(action)
+                returns += np.where(finished, 0.0, reward)
+                solved |= step_success(info, n) & ~finished
+                finished |= terminated | truncated
+                self.env_steps += n
+            solved_total += solved
+        return [Score(float(s), float(r))
+                for s, r in zip(solved_total / self.episodes, returns / self.episodes, strict=True)]
+
+    def close(self) -> None:
+        for envs, _ in self._envs.values():
+            envs.close()
+        self._envs.clear()

@@ -1,0 +1,151 @@
+"""Subspace search: a new task's w_new inside the span of Φ, with the actor's Φ frozen.
+
+Both strategies first score the points the subspace already holds: each old task's w and
+their mean. A new task that an old skill already solves is then found with no training.
+``gradient`` continues with SAC on the new task, training w_new (and a copy of the critic);
+``cmaes`` continues with CMA-ES over the K numbers of w_new, scored by rollouts.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from continual.growth import freeze
+from continual.options import ExtendOptions
+from continual.sac import TaskLearner, finite, task_view
+from continual.scoring import Score, Scorer, best_index, curve_point, reaches
+from paco.agent import Actor, MultiTaskSAC, TwinCritic
+
+
+@dataclass
+class SearchResult:
+    """The best point found, and what the search learned on the way."""
+
+    actor: Actor
+    """The frozen actor the search ran with (bit-identical to the checkpoint's)."""
+    critic: TwinCritic
+    """The new task's critic: the copy SAC trained, or the shared one for ``cmaes``."""
+    w: Tensor
+    score: Score
+    log_alpha: float
+    candidates: list[dict[str, Any]]
+    curve: list[dict[str, Any]]
+    steps: int = 0
+    updates: int = 0
+    extreme: int = 0
+    learner: TaskLearner | None = None
+    diverged_at: int | None = None
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    def improve(self, w: Tensor, score: Score) -> None:
+        if score > self.score:
+            self.w, self.score = w, score
+
+
+def candidates(agent: MultiTaskSAC, tasks: list[str]) -> tuple[list[str], Tensor, Tensor]:
+    """Names, points (T+1, K) and temperatures of the subspace's own candidates."""
+    w = agent.composition.detach()
+    log_alpha = agent.log_alpha.detach()
+    names = [f"w of {t}" for t in tasks] + ["mean of the old w"]
+    return (names, torch.cat([w, w.mean(0, keepdim=True)]),
+            torch.cat([log_alpha, log_alpha.mean(0, keepdim=True)]))
+
+
+def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: Scorer,
+           make_learner: Callable[[], TaskLearner], bar: tqdm) -> SearchResult:
+    """Score the candidates, then search from the best of them unless it already reaches
+    the threshold (or ``search_steps`` is 0)."""
+    actor = copy.deepcopy(agent.actor)
+    freeze(actor)
+    names, ws, log_alphas = candidates(agent, tasks)
+    scores = scorer(actor, ws)
+    best = best_index(scores)
+    result = SearchResult(
+        actor=actor, critic=agent.critic, w=ws[best], score=scores[best],
+        log_alpha=float(log_alphas[best]),
+        candidates=[{"name": n, "chosen": i == best, **s.as_dict(), "w": w.tolist()}
+                    for i, (n, s, w) in enumerate(zip(names, scores, ws, strict=True))],
+        curve=[curve_point(0, scores[best], ws[best])],
+    )
+    bar.set_postfix_str(f"candidates success={result.score.success:.2f}")
+    if reaches(result.score.success, opts.threshold) or opts.search_steps == 0:
+        return result
+    if opts.search == "gradient":
+        _gradient(agent, result, opts, scorer, make_learner(), bar)
+    else:
+        _cmaes(agent, result, opts, scorer, bar)
+    assert not any(p.requires_grad for p in actor.parameters()), "Φ was unfrozen"
+    return result
+
+
+def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, scorer: Scorer,
+              learner: TaskLearner, bar: tqdm) -> None:
+    """SAC on the new task: the actor trains w_new only; the critic is a trainable copy."""
+    critic = copy.deepcopy(agent.critic)
+    view = task_view(agent.cfg, result.actor, critic, result.w, result.log_alpha)
+
+    def evaluate(step: int) -> bool:
+        if not finite(view):
+            result.diverged_at = step
+            return True
+        w = view.composition.detach()[0].clone()
+        score = scorer(result.actor, w[None])[0]
+        result.curve.append(curve_point(step, score, w))
+        result.improve(w, score)
+        bar.set_postfix_str(f"search success={score.success:.2f} best={result.score.success:.2f}")
+        return reaches(score.success, opts.threshold)
+
+    result.steps = learner.run(view, opts.search_steps, opts.eval_every, evaluate, bar)
+    result.updates = learner.updates
+    result.learner = learner
+    if result.diverged_at is None:
+        result.critic = critic
+        result.log_alpha = float(view.log_alpha.detach()[0])
+        result.extreme = int(view.extreme_counts[0])
+
+
+def _ranks(scores: list[Score]) -> list[float]:
+    """CMA-ES fitness to minimise: 0 for the best point, 1 for the next (ties as in
+    `best_index`). CMA-ES only uses the ranking, so nothing is lost."""
+    order = sorted(range(len(scores)), key=lambda i: (scores[i], -i), reverse=True)
+    fitness = [0.0] * len(scores)
+    for rank, i in enumerate(order):
+        fitness[i] = float(rank)
+    return fitness
+
+
+def _cmaes(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, scorer: Scorer,
+           bar: tqdm) -> None:
+    """CMA-ES over w_new from the best candidate; one generation costs popsize rollouts of
+    ``eval_episodes`` episodes, and no generation starts that would overrun the budget."""
+    import cma
+
+    sigma0 = max(float(agent.composition.detach().std(correction=0)), 0.1)
+    es = cma.CMAEvolutionStrategy(result.w.tolist(), sigma0,
+                                  {"seed": opts.seed + 1, "verbose": -9})
+    cost = es.popsize * scorer.episodes * scorer.env_cfg.episode_length
+    result.stats = {"sigma0": sigma0, "popsize": es.popsize, "generations": 0}
+    while result.steps + cost <= opts.search_steps:
+        xs = es.ask()
+        ws = torch.as_tensor(np.asarray(xs), dtype=torch.float32)
+        before = scorer.env_steps
+        scores = scorer(result.actor, ws)
+        es.tell(xs, _ranks(scores))
+        result.steps += scorer.env_steps - before
+        result.stats["generations"] += 1
+        best = best_index(scores)
+        result.curve.append(curve_point(result.steps, scores[best], ws[best]))
+        result.improve(ws[best], scores[best])
+        bar.update(scorer.env_steps - before)
+        bar.set_postfix_str(f"cmaes success={scores[best].success:.2f} "
+                            f"best={result.score.success:.2f}")
+        if reaches(result.score.success, opts.threshold):
+            break

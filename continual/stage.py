@@ -1,0 +1,142 @@
+"""One stage: learn one new task by subspace search, then decide, then grow Φ if needed.
+
+Decisions:
+
+- ``subspace``: the best point's success reached the threshold; Φ is unchanged and W gains
+  the row w_new.
+- ``grown``: it did not; ``--grow-groups`` new groups are added and trained for the new task.
+- ``subspace-below-threshold``: it did not, but growth is off (``--grow-groups 0``); the best
+  point is kept anyway.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from continual.growth import freeze_old_groups, grow, old_groups_equal, with_old_groups
+from continual.options import ExtendOptions
+from continual.sac import TaskLearner, finite, snapshot, task_view
+from continual.scoring import Score, Scorer, curve_point, reaches
+from continual.search import SearchResult, search
+from paco.agent import MultiTaskSAC
+from paco.envs import ACTION_DIM, OBS_DIM
+
+
+@dataclass
+class GrowthResult:
+    view: MultiTaskSAC
+    """The one-task view, restored to its best evaluated point."""
+    score: Score
+    curve: list[dict[str, Any]]
+    steps: int
+    updates: int
+    diverged_at: int | None = None
+
+
+@dataclass
+class StageOutcome:
+    agent: MultiTaskSAC
+    """The extended agent: the old tasks, then the new one."""
+    decision: str
+    found: SearchResult
+    growth: GrowthResult | None
+
+    @property
+    def steps(self) -> int:
+        """Env steps spent learning (search and growth; evaluations not counted)."""
+        return self.found.steps + (self.growth.steps if self.growth else 0)
+
+    @property
+    def updates(self) -> int:
+        return self.found.updates + (self.growth.updates if self.growth else 0)
+
+
+def learn_task(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: Scorer,
+               make_learner: Callable[[], TaskLearner], bar: tqdm) -> StageOutcome:
+    """Search the subspace for the new task, decide, grow if needed; the old agent is left as
+    it was."""
+    found = search(agent, tasks, opts, scorer, make_learner, bar)
+    solved = reaches(found.score.success, opts.threshold)
+    if solved or opts.grow_groups == 0:
+        decision = "subspace" if solved else "subspace-below-threshold"
+        if not old_groups_equal(agent.actor, found.actor):
+            raise RuntimeError("the subspace search changed Φ")
+        new = assemble(agent, found.actor, agent.critic, agent.critic_target,
+                       found.w, found.log_alpha, found.extreme)
+        return StageOutcome(new, decision, found, None)
+    growth = _grow_and_train(agent, found, opts, scorer, make_learner, bar)
+    view = growth.view
+    if not (old_groups_equal(agent.actor, view.actor) and old_groups_equal(agent.critic, view.critic)):
+        raise RuntimeError("training the new groups changed the old groups")
+    new = assemble(agent, view.actor, view.critic,
+                   with_old_groups(agent.critic_target, view.critic_target),
+                   view.composition.detach()[0], float(view.log_alpha.detach()[0]),
+                   int(view.extreme_counts[0]))
+    return StageOutcome(new, "grown", found, growth)
+
+
+def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOptions,
+                    scorer: Scorer, make_learner: Callable[[], TaskLearner],
+                    bar: tqdm) -> GrowthResult:
+    """Add the new groups, start w_new one-hot on the first of them (the best subspace point,
+    exactly), train with SAC with the old groups frozen, and keep the best evaluated point."""
+    k, groups = agent.cfg.num_groups, opts.grow_groups
+    actor = grow(agent.actor, found.w, groups)
+    critic = grow(agent.critic, found.w, groups, source=found.critic)
+    w = torch.zeros(k + groups)
+    w[k] = 1.0
+    view = task_view(agent.cfg, actor, critic, w, found.log_alpha)
+    freeze_old_groups(view.actor, k)
+    freeze_old_groups(view.critic, k)
+
+    start = scorer(view.actor, view.composition.detach())[0]
+    out = GrowthResult(view, start, [curve_point(found.steps, start, w)], 0, 0)
+    bar.set_postfix_str(f"growth success={start.success:.2f}")
+    best_state = snapshot(view)
+
+    def evaluate(step: int) -> bool:
+        nonlocal best_state
+        if not finite(view):
+            out.diverged_at = step
+            return True
+        w_now = view.composition.detach()[0].clone()
+        score = scorer(view.actor, w_now[None])[0]
+        out.curve.append(curve_point(found.steps + step, score, w_now))
+        if score > out.score:
+            out.score, best_state = score, snapshot(view)
+        bar.set_postfix_str(f"growth success={score.success:.2f} best={out.score.success:.2f}")
+        return False
+
+    if opts.grow_steps:
+        learner = found.learner or make_learner()
+        updates_before = learner.updates
+        out.steps = learner.run(view, opts.grow_steps, opts.eval_every, evaluate, bar)
+        out.updates = learner.updates - updates_before
+    view.load_state_dict(best_state)
+    return out
+
+
+@torch.no_grad()
+def assemble(agent: MultiTaskSAC, actor: nn.Module, critic: nn.Module, target: nn.Module,
+             w: Tensor, log_alpha: float, extreme: int) -> MultiTaskSAC:
+    """The agent for the old tasks plus one: W gets zero columns for the new groups (old
+    tasks) and the row w (new task)."""
+    k_new = w.numel()
+    old_w = agent.composition.detach()
+    cfg = replace(agent.cfg, num_groups=k_new)
+    new = MultiTaskSAC(cfg, agent.num_tasks + 1, OBS_DIM, ACTION_DIM)
+    state = {f"actor.{n}": v for n, v in actor.state_dict().items()}
+    state |= {f"critic.{n}": v for n, v in critic.state_dict().items()}
+    state |= {f"critic_target.{n}": v for n, v in target.state_dict().items()}
+    pad = torch.zeros(old_w.shape[0], k_new - old_w.shape[1])
+    state["composition"] = torch.cat([torch.cat([old_w, pad], 1), w[None]])
+    state["log_alpha"] = torch.cat([agent.log_alpha.detach(), torch.tensor([log_alpha])])
+    state["extreme_counts"] = torch.cat([agent.extreme_counts, torch.tensor([extreme])])
+    new.load_state_dict(state)
+    return new

@@ -1,0 +1,307 @@
+"""paco extend: subspace search, growth, no forgetting, sequences and bad input (real runs)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import paco
+from continual.extend import action_drift, checkpoint_payload
+from continual.growth import comp_layers, freeze_old_groups, grow
+from continual.report import auc, forward_transfer, reference_curve
+from continual.scoring import Score, best_index, reaches
+from continual.search import _ranks
+from continual.stage import assemble
+from paco.agent import MultiTaskSAC
+from paco.checkpoint import checkpoint_name, read_checkpoint, run_checkpoints, save_checkpoint
+from paco.cli import main
+from paco.config import apply_overrides, preset
+from paco.envs import ACTION_DIM, OBS_DIM
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Small nets on a shared 2-core CPU run much faster on one thread."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory) -> Path:
+    """A trained smoke run: reach-v3 and push-v3, K=2, hidden [32, 32]."""
+    run = tmp_path_factory.mktemp("smoke") / "run"
+    assert main(["train", "--preset", "smoke", "--steps", "200", "--run-dir", str(run),
+                 "--no-progress"]) == 0
+    return run
+
+
+def _extend(smoke: Path, out: Path, *args: str) -> dict:
+    argv = ["extend", "--checkpoint", str(smoke), "--out", str(out), "--no-progress", *args]
+    assert main(argv) == 0
+    return json.loads((out / "extension.json").read_text())
+
+
+def _agent_state(run: Path) -> dict[str, torch.Tensor]:
+    return read_checkpoint(run_checkpoints(run)[-1])["agent"]
+
+
+def _networks(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in state.items() if k.startswith(("actor.", "critic"))}
+
+
+def test_gradient_search_freezes_phi_and_learns_only_w_new(smoke, tmp_path):
+    out = tmp_path / "ext"
+    record = _extend(smoke, out, "--new-task", "reach-wall-v3", "--search", "gradient",
+                     "--search-steps", "120", "--eval-every", "60", "--threshold", "1",
+                     "--grow-groups", "0")
+    stage = record["stages"][0]
+    assert stage["decision"] == "subspace-below-threshold"
+    assert stage["k_before"] == stage["k_after"] == 2
+    assert stage["search"]["updates"] > 0
+    old, new = _agent_state(smoke), _agent_state(out)
+    for name, tensor in _networks(old).items():  # actor, critic and target: bit for bit
+        assert torch.equal(tensor, new[name]), name
+    assert new["composition"].shape == (3, 2)
+    assert torch.equal(new["composition"][:2], old["composition"])
+    assert torch.equal(new["log_alpha"][:2], old["log_alpha"])
+    curve = stage["search"]["curve"]
+    assert any(p["w"] != curve[0]["w"] for p in curve[1:]), "SAC did not move w_new"
+    assert new["composition"][2].tolist() == stage["search"]["best"]["w"]
+    assert paco.load(out).tasks == ["reach-v3", "push-v3", "reach-wall-v3"]
+
+
+def test_cmaes_growth_keeps_old_actions_bit_identical(smoke, tmp_path):
+    old_file = run_checkpoints(smoke)[-1]
+    digest = hashlib.sha256(old_file.read_bytes()).hexdigest()
+    out = tmp_path / "ext"
+    record = _extend(smoke, out, "--new-task", "reach-wall-v3", "--search", "cmaes",
+                     "--search-steps", "300", "--threshold", "1", "--grow-groups", "2",
+                     "--grow-steps", "100", "--eval-every", "50")
+    stage = record["stages"][0]
+    assert stage["decision"] == "grown"
+    assert stage["search"]["generations"] >= 1
+    assert (stage["k_before"], stage["k_after"]) == (2, 4)
+    by_path = stage["old_tasks"]["action_diff_by_path"]
+    assert by_path["all_tasks_batch"] == by_path["one_task_batch"] == 0.0
+    assert stage["old_tasks"]["success_after"] == stage["old_tasks"]["success_before"]
+    assert hashlib.sha256(old_file.read_bytes()).hexdigest() == digest  # old run untouched
+
+    old, new = _agent_state(smoke), _agent_state(out)
+    for name, tensor in _networks(old).items():  # old groups frozen, new groups appended
+        assert new[name].shape[0] == tensor.shape[0] + 2
+        assert torch.equal(new[name][:2], tensor), name
+    w = new["composition"]
+    assert torch.equal(w[:2, :2], old["composition"]) and not w[:2, 2:].any()
+
+    before, after = paco.load(smoke), paco.load(out)
+    assert after.num_groups == 4
+    obs = torch.Generator().manual_seed(0)
+    probe = torch.randn(2, 256, OBS_DIM, generator=obs)
+    for t, task in enumerate(before.tasks):  # one task at a time, as paco.load users act
+        a = before.act(probe[t].numpy(), task)
+        b = after.act(probe[t].numpy(), task)
+        assert np.abs(a - b).max() == 0.0
+    batched = before.agent.act(probe, deterministic=True)  # all tasks at once, as in eval
+    batched_new = after.agent.act(torch.cat([probe, probe[:1]]), deterministic=True)[:2]
+    assert (batched - batched_new).abs().max().item() == 0.0
+
+
+def test_growth_keeps_old_actions_on_every_path_at_quick_size():
+    torch.manual_seed(0)
+    cfg = preset("quick").agent
+    old = MultiTaskSAC(cfg, 3, OBS_DIM, ACTION_DIM)
+    with torch.no_grad():
+        for layer in comp_layers(old.actor):  # distinct groups, as after training
+            layer.weight.normal_(0.0, 0.1)
+    actor = grow(old.actor, old.composition.detach()[0], groups=1)
+    critic = grow(old.critic, old.composition.detach()[0], groups=1)
+    new = assemble(old, actor, critic, critic, torch.randn(4), 0.0, 0)
+    drift = action_drift(old, new, torch.randn(3, 64, OBS_DIM))
+    assert drift["all_tasks_batch"] == drift["one_task_batch"] == 0.0
+    assert drift == dict.fromkeys(drift, 0.0), drift
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_growth_starts_at_best_point_and_adam_leaves_old_groups_alone(fused):
+    cfg = preset("smoke").agent
+    agent = MultiTaskSAC(cfg, 2, OBS_DIM, ACTION_DIM)
+    w_best = torch.tensor([0.7, -1.3])
+    grown = grow(agent.actor, w_best, groups=2)
+    one_hot = torch.tensor([0.0, 0.0, 1.0, 0.0])
+    obs = torch.randn(64, OBS_DIM)
+    with torch.no_grad():
+        assert torch.equal(grown.deterministic(obs, one_hot),
+                           agent.actor.deterministic(obs, w_best))
+    freeze_old_groups(grown, 2)
+    opt = torch.optim.Adam(grown.parameters(), lr=1e-2, fused=fused)
+    for _ in range(5):
+        opt.zero_grad()
+        grown.sample(obs, torch.tensor([0.3, 0.2, 1.0, 0.5]))[1].sum().backward()
+        opt.step()
+    for old, new in zip(comp_layers(agent.actor), comp_layers(grown), strict=True):
+        assert torch.equal(new.weight[:2], old.weight) and torch.equal(new.bias[:2], old.bias)
+        assert not torch.equal(new.weight[2:], old.weight[:2].sum(0).expand(2, -1, -1))
+
+
+def _reach_skill_checkpoint(path: Path) -> Path:
+    """Two tasks whose first w is a hand-made reach controller (action = tanh(10·(goal −
+    hand))), listed as reach-wall-v3; the second group is its negative, so the other
+    candidates (w of push-v3, and the mean, which composes to zero) do not reach."""
+    config = apply_overrides(preset("smoke"), {"env.tasks": ["reach-wall-v3", "push-v3"]})
+    agent = MultiTaskSAC(config.agent, 2, OBS_DIM, ACTION_DIM)
+    l0, l1, l2 = agent.actor.net.layers
+    with torch.no_grad():
+        for layer in (l0, l1, l2):
+            layer.weight.zero_()
+            layer.bias.zero_()
+        for j in range(3):  # hidden units j and 3+j: relu(±(goal_j − hand_j))
+            l0.weight[0, 36 + j, j], l0.weight[0, j, j] = 1.0, -1.0
+            l0.weight[0, 36 + j, 3 + j], l0.weight[0, j, 3 + j] = -1.0, 1.0
+            l2.weight[0, j, j], l2.weight[0, 3 + j, j] = 10.0, -10.0
+        for j in range(6):
+            l1.weight[0, j, j] = 1.0
+        l2.bias[0, 4:] = -10.0  # smallest log-std
+        for layer in (l0, l1, l2):
+            layer.weight[1] = -layer.weight[0]
+            layer.bias[1] = -layer.bias[0]
+        agent.composition.copy_(torch.eye(2))
+    file = path / checkpoint_name(0)
+    save_checkpoint(file, checkpoint_payload(agent, config, 0, 0, np.random.default_rng(0)))
+    return file
+
+
+def test_new_task_solved_by_an_old_skill_is_found_by_candidates(tmp_path):
+    ckpt = _reach_skill_checkpoint(tmp_path)
+    out = tmp_path / "ext"
+    assert main(["extend", "--checkpoint", str(ckpt), "--out", str(out), "--no-progress",
+                 "--new-task", "reach-v3", "--eval-episodes", "3", "--search", "cmaes"]) == 0
+    stage = json.loads((out / "extension.json").read_text())["stages"][0]
+    assert stage["decision"] == "subspace" and stage["growth"] is None
+    assert stage["search"]["steps"] == 0 and len(stage["search"]["curve"]) == 1
+    chosen = [c for c in stage["search"]["candidates"] if c["chosen"]]
+    assert [c["name"] for c in chosen] == ["w of reach-wall-v3"]
+    assert chosen[0]["success"] >= 0.8 > max(
+        c["success"] for c in stage["search"]["candidates"] if not c["chosen"])
+    assert (stage["k_before"], stage["k_after"]) == (2, 2)
+    w = _agent_state(out)["composition"]
+    assert torch.equal(w[2], w[0])  # a copy of the old skill's w
+    assert stage["success"] >= 0.8
+
+
+def test_decision_rules_ties_and_zero_success():
+    tie = [Score(0.6, 10.0), Score(0.6, 12.0), Score(0.6, 12.0), Score(0.2, 99.0)]
+    assert best_index(tie) == 1  # same success: higher return, then the earliest
+    zeros = [Score(0.0, 3.0), Score(0.0, 7.5), Score(0.0, 1.0)]
+    assert best_index(zeros) == 1  # no success anywhere: the return alone ranks
+    assert best_index([Score(0.0, 0.0)] * 3) == 0
+    for scores in (tie, zeros):
+        assert _ranks(scores).index(0.0) == best_index(scores)
+    assert reaches(0.8, 0.8) and not reaches(0.79, 0.8)
+    assert reaches(0.0, 0.0)  # threshold 0: the best candidate always counts as solved
+    assert not reaches(0.0, 1e-9)  # zero success everywhere with threshold > 0: grow
+
+
+def test_forward_transfer_is_the_normalised_area_between_curves(tmp_path):
+    assert auc([(0, 1.0)], 100) == 1.0
+    assert auc([(0, 0.0), (100, 1.0)], 100) == pytest.approx(0.5)
+    assert auc([(50, 1.0)], 100) == pytest.approx(0.75)  # starts from 0 at step 0, then flat
+    assert auc([(0, 0.0), (200, 1.0)], 100) == pytest.approx(0.25)  # cut at the budget
+    ours, scratch = [(0, 1.0)], [(0, 0.0), (100, 1.0)]
+    assert forward_transfer(ours, scratch, 100) == pytest.approx(1.0)
+    assert forward_transfer(scratch, scratch, 100) == pytest.approx(0.0)
+    assert forward_transfer(ours, ours, 100) is None
+
+    run = tmp_path / "scratch"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"tasks": ["reach-wall-v3"]}))
+    (run / "metrics.csv").write_text(
+        "env_steps,updates,mean_success,success_reach-wall-v3\n50,0,0.0,0.0\n100,50,1.0,1.0\n")
+    assert reference_curve(run) == ("reach-wall-v3", [(50.0, 0.0), (100.0, 1.0)])
+
+
+def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path):
+    ref = tmp_path / "scratch"
+    ref.mkdir()
+    (ref / "config.json").write_text(json.dumps({"tasks": ["reach-wall-v3"]}))
+    (ref / "metrics.csv").write_text("env_steps,success_reach-wall-v3\n60,0.0\n120,0.0\n")
+    out = tmp_path / "seq"
+    record = _extend(smoke, out, "--new-task", "reach-wall-v3", "--new-task", "button-press-v3",
+                     "--search-steps", "60", "--eval-every", "60", "--grow-steps", "60",
+                     "--threshold", "1", "--reference", str(ref))
+    matrix = record["forgetting_matrix"]
+    tasks = ["reach-v3", "push-v3", "reach-wall-v3", "button-press-v3"]
+    assert matrix["tasks"] == tasks
+    assert matrix["stages"] == ["base", "reach-wall-v3", "button-press-v3"]
+    rows = matrix["success"]
+    assert [[x is None for x in row] for row in rows] == [
+        [False, False, True, True], [False, False, False, True], [False] * 4]
+    assert rows[0][:2] == rows[1][:2] == rows[2][:2] and rows[1][2] == rows[2][2]
+    assert [s["k_after"] for s in record["stages"]] == [3, 4]
+    assert list(record["stages"][1]["old_tasks"]["success_before"]) == tasks[:3]
+    assert all(s["old_tasks"]["action_diff_by_path"]["all_tasks_batch"] == 0.0
+               for s in record["stages"])
+    assert set(record["forward_transfer"]["per_task"]) == set(tasks[2:])
+    assert record["stages"][0]["forward_transfer"] is not None
+    assert paco.load(out).tasks == tasks
+    assert len(run_checkpoints(out)) == 1
+
+
+def _one_line_error(capsys, argv: list[str], *expected: str) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("paco extend: error: "), err
+    for text in expected:
+        assert text in err[0], err[0]
+
+
+def test_bad_inputs_are_one_line_errors(smoke, tmp_path, capsys):
+    base = ["extend", "--checkpoint", str(smoke), "--out", str(tmp_path / "o"), "--no-progress"]
+    _one_line_error(capsys, [*base, "--new-task", "drawer-clse-v3"],
+                    "unknown task", "drawer-close-v3")
+    _one_line_error(capsys, [*base, "--new-task", "push-v3"], "already in", "paco eval")
+    _one_line_error(capsys, [*base, "--sequence", "cw10"], "push-v3 is already in")
+    for bad in ("1.5", "-0.1", "nan"):
+        _one_line_error(capsys, [*base, "--new-task", "reach-wall-v3", "--threshold", bad],
+                        "--threshold must be in [0, 1]")
+    other = ["--new-task", "reach-wall-v3"]
+    _one_line_error(capsys, ["extend", "--checkpoint", str(tmp_path / "nope"), *other],
+                    "not found")
+
+    good = read_checkpoint(run_checkpoints(smoke)[-1])
+    broken = tmp_path / "broken.ckpt"
+    raw = bytearray(run_checkpoints(smoke)[-1].read_bytes())
+    raw[-10] ^= 0xFF
+    broken.write_bytes(bytes(raw))
+    _one_line_error(capsys, ["extend", "--checkpoint", str(broken), *other], "corrupted")
+
+    reshaped = dict(good, config={**good["config"],
+                                  "agent": {**good["config"]["agent"], "hidden": [64, 64]}})
+    save_checkpoint(tmp_path / "shape.ckpt", reshaped)
+    _one_line_error(capsys, ["extend", "--checkpoint", str(tmp_path / "shape.ckpt"), *other],
+                    "does not fit")
+
+    mtsac = apply_overrides(preset("smoke"), {"agent.variant": "mtsac"})
+    agent = MultiTaskSAC(mtsac.agent, 2, OBS_DIM, ACTION_DIM)
+    save_checkpoint(tmp_path / "mtsac.ckpt",
+                    checkpoint_payload(agent, mtsac, 0, 0, np.random.default_rng(0)))
+    _one_line_error(capsys, ["extend", "--checkpoint", str(tmp_path / "mtsac.ckpt"), *other],
+                    "mtsac")
+
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "x").write_text("")
+    _one_line_error(capsys, ["extend", "--checkpoint", str(smoke), "--out", str(full), *other],
+                    "not empty")
+    _one_line_error(capsys, ["extend", "--checkpoint", str(smoke), "--out",
+                             str(smoke / "inside"), *other], "inside the checkpoint's run")
+    with pytest.raises(SystemExit) as stop:
+        main(["extend", "--checkpoint", str(smoke)])
+    assert stop.value.code == 2
+    assert "--new-task" in capsys.readouterr().err
