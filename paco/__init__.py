@@ -1,6 +1,12 @@
 """paco: parameter-compositional multi-task and continual RL on Meta-World."""
 
+import os
 from importlib import metadata
+
+# OpenMP's default busy-waiting makes torch's small parallel ops stall for milliseconds on a
+# shared or small CPU (an update ran ~50x slower on a busy 2-core machine). Must be set
+# before torch is first imported; an explicit setting by the user wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 try:
     __version__ = metadata.version("paco")

@@ -284,9 +284,10 @@ class GraphedUpdate:
     which is what a small-batch update on a GPU needs; the update has no host sync, so it
     can be captured. ``__call__(batch)`` copies the batch into the static tensors and
     replays; the returned statistics are static tensors too, overwritten by the next call.
-    The Adam optimisers are made ``capturable`` (step counts on the GPU). No ``loss_scale``.
-    With ``capture=False`` (any device) the same copy-in path calls the eager update, which
-    is how the wrapper is tested without a GPU.
+    The Adam optimisers are made ``capturable`` (step counts on the GPU), and capturing runs
+    ``warmup`` real updates on the example batch first. No ``loss_scale``. With
+    ``capture=False`` (any device) the same copy-in path calls the eager update, which is how
+    the wrapper is tested without a GPU.
     """
 
     def __init__(self, agent: MultiTaskSAC, example: dict[str, Tensor], capture: bool = True,

@@ -4,7 +4,9 @@ A `CompositionalLinear` holds K weight groups V (K, in, out) and K bias groups b
 For a task with compositional vector w (K,), it acts as the Linear layer with weight
 Σ_k w_k V_k and bias Σ_k w_k b_k. The weights are composed first (one small matmul of W with
 Φ), then the batch goes through one batched matmul per task. The batch is never expanded
-K-fold, so the layer costs about what a plain Linear layer costs.
+K-fold, so the layer costs about what a plain Linear layer costs. One sample per task
+(acting) is the exception: composing would cost more than the sample, so it goes through the
+K groups and their outputs are mixed.
 """
 
 from __future__ import annotations
@@ -16,10 +18,13 @@ from torch import Tensor, nn
 
 
 def _ordered_sum(w: Tensor, groups: Tensor) -> Tensor:
-    """Σ_k w[:, k] · groups[k], added in group order, for w ``(L, K)`` and groups ``(K, n)``."""
+    """Σ_k w[:, k] · groups[k], added in group order, for w ``(L, K)`` and groups ``(K, ...)``.
+
+    Each step is one in-place multiply-add, so a group with weight 0 adds exactly nothing.
+    """
     out = w[:, :1] * groups[0]
     for k in range(1, w.shape[1]):
-        out = out + w[:, k : k + 1] * groups[k]
+        out.addcmul_(w[:, k : k + 1], groups[k])
     return out
 
 
@@ -83,7 +88,15 @@ class CompositionalLinear(nn.Module):
         if x.shape[-1] != self.in_features:
             raise ValueError(f"x must end in in_features={self.in_features}, got {x.shape[-1]}")
         lead, batch = w.shape[:-1], x.shape[-2]
-        weight, bias = self.compose(w.reshape(-1, k))
+        flat_w = w.reshape(-1, k)
+        if batch == 1:
+            # One sample per task (acting): run it through every group, x V_k + b_k, and mix
+            # the K outputs in group order. That reads Φ once instead of writing a weight per
+            # task, and, like the ordered compose, a group with weight 0 changes no bit.
+            flat_x = x.reshape(1, -1, self.in_features).expand(k, -1, -1)
+            per_group = torch.baddbmm(self.bias.unsqueeze(1), flat_x, self.weight)
+            return _ordered_sum(flat_w, per_group).view(*lead, 1, self.out_features)
+        weight, bias = self.compose(flat_w)
         flat_x = x.reshape(weight.shape[0], batch, self.in_features)
         y = torch.baddbmm(bias.unsqueeze(1), flat_x, weight)
         return y.view(*lead, batch, self.out_features)
