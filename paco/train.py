@@ -179,6 +179,8 @@ def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
     if resume:
         if not (run_dir / CONFIG_FILE).exists():
             raise PacoError(f"cannot resume: {run_dir} is not a paco run folder (no {CONFIG_FILE})")
+        for stale in run_dir.rglob(".*.tmp"):  # left by a write that a kill interrupted
+            stale.unlink(missing_ok=True)
         return
     if run_dir.exists() and any(run_dir.iterdir()):
         if not overwrite:

@@ -72,7 +72,8 @@ def test_sigkill_at_a_random_moment_then_resume_matches_uninterrupted(tmp_path, 
     a, b = read_checkpoint(run_checkpoints(run)[-1]), read_checkpoint(run_checkpoints(uninterrupted)[-1])
     for key in a["agent"]:
         assert torch.equal(a["agent"][key], b["agent"][key]), key
-    assert all(not p.exists() for p in leftovers) or leftovers == []
+    assert not any(p.exists() for p in leftovers)  # temp files of a killed write are cleared
+    assert not list(run.rglob("*.tmp"))
 
 
 def test_sigterm_writes_a_checkpoint_and_exits_143(tmp_path):
