@@ -85,3 +85,43 @@ def test_unwritable_run_dir(tmp_path):
     assert_clean_failure(code, err, tmp_path)
     assert "cannot create run folder" in err
     assert blocker.read_text() == "I am a file"
+
+
+outside_unit = st.one_of(st.floats(max_value=-1e-6, allow_nan=False),
+                         st.floats(min_value=1.000001, allow_infinity=False))
+
+
+@FUZZ
+@given(threshold=outside_unit, missing=names)
+def test_extend_rejects_bad_threshold_and_missing_checkpoints(tmp_path, threshold, missing):
+    ckpt = str(tmp_path / f"no-{missing}")
+    code, err = run(["extend", "--checkpoint", ckpt, "--new-task", "drawer-close-v2",
+                     "--threshold", repr(threshold), "--out", str(tmp_path / "out")])
+    assert_clean_failure(code, err, tmp_path)
+    assert not (tmp_path / "out").exists()
+
+
+@FUZZ
+@given(missing=names, view=st.sampled_from(["--pca", "--heatmap", "--video"]))
+def test_analyze_rejects_missing_inputs(tmp_path, missing, view):
+    target = str(tmp_path / f"no-{missing}")
+    argv = ["analyze", view, target] if view == "--video" else ["analyze", view, "--checkpoint", target]
+    code, err = run([*argv, "--out", str(tmp_path / "out")])
+    assert_clean_failure(code, err, tmp_path)
+
+
+@FUZZ
+@given(repeats=negative)
+def test_bench_rejects_bad_numbers(tmp_path, repeats):
+    code, err = run(["bench", "--size", "tiny", "--repeats", repeats])
+    assert_clean_failure(code, err, tmp_path)
+
+
+@FUZZ
+@given(seeds=st.sampled_from(["a-b", "5-2", "-3", "1,,x", "0-", "x"]),
+       junk=st.text(alphabet="xyz,-", min_size=1, max_size=5).filter(lambda s: "x" in s or "y" in s
+                                                                    or "z" in s))
+def test_sweep_rejects_bad_seed_specs(tmp_path, seeds, junk):
+    code, err = run(["sweep", "--local-serial", "--preset", "smoke", "--seeds", f"{seeds}{junk}",
+                     "--out", str(tmp_path / "sweep")])
+    assert_clean_failure(code, err, tmp_path)
