@@ -17,6 +17,7 @@ import pandas as pd
 
 from analysis.loader import METHOD_NAMES, Run, Setting, group_runs, paper_results
 from analysis.style import format_steps
+from paco.config import flatten
 from paco.errors import PacoError
 
 STD_KIND = "sample standard deviation (ddof=1)"
@@ -122,19 +123,9 @@ def summarise(runs: list[Run], at_steps: list[int]) -> pd.DataFrame:
     return df
 
 
-def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in d.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[prefix + key] = value
-    return out
-
-
 def _note_differences(setting: Setting, method: str, runs: list[Run]) -> None:
     """Say when runs averaged as seeds differ in more than their seed."""
-    configs = [_flat(r.config) for r in runs]
+    configs = [flatten(r.config) for r in runs]
     keys = sorted(k for k in configs[0] if k not in _IGNORED_KEYS
                   and any(c.get(k) != configs[0][k] for c in configs[1:]))
     if keys:

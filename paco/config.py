@@ -117,7 +117,7 @@ def to_dict(config: Any) -> dict[str, Any]:
 
 def from_dict(data: dict[str, Any]) -> TrainConfig:
     """Rebuild a `TrainConfig` from `to_dict` output; unknown keys are an error."""
-    return _apply(TrainConfig(), _flatten(data))
+    return _apply(TrainConfig(), flatten(data))
 
 
 def apply_overrides(config: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
@@ -129,7 +129,7 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     """Flattened overrides from a TOML file whose tables mirror the config (``[agent]`` ...)."""
     try:
         with open(path, "rb") as f:
-            return _flatten(tomllib.load(f))
+            return flatten(tomllib.load(f))
     except FileNotFoundError:
         raise PacoError(f"config file not found: {path}") from None
     except tomllib.TOMLDecodeError as e:
@@ -167,11 +167,12 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp)).replace("typing.", "")
 
 
-def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested dicts to dotted keys: ``{"agent": {"tau": 1}}`` -> ``{"agent.tau": 1}``."""
     flat = {}
     for key, value in data.items():
         if isinstance(value, dict):
-            flat.update(_flatten(value, f"{prefix}{key}."))
+            flat.update(flatten(value, f"{prefix}{key}."))
         else:
             flat[prefix + key] = value
     return flat
