@@ -15,12 +15,15 @@ from paco.envs import ACTION_DIM, OBS_DIM, resolve_task
 from paco.errors import PacoError
 
 
-def agent_from_checkpoint(ckpt: dict[str, Any], source: Path | str = "checkpoint") -> MultiTaskSAC:
-    """Rebuild the agent a checkpoint describes and load its weights (optimisers included)."""
+def agent_from_checkpoint(ckpt: dict[str, Any], source: Path | str = "checkpoint",
+                          device: torch.device | str = "cpu") -> MultiTaskSAC:
+    """Rebuild the agent a checkpoint describes on ``device`` and load its weights and
+    optimiser states (loaded after the move, so they land on the parameters' device)."""
     try:
         config = from_dict(ckpt["config"])
         agent = MultiTaskSAC(config.agent, len(ckpt["tasks"]), OBS_DIM, ACTION_DIM)
         agent.load_state_dict(ckpt["agent"])
+        agent.to(device)
         if "optimizers" in ckpt:
             for name, opt in agent.optimizers().items():
                 opt.load_state_dict(ckpt["optimizers"][name])

@@ -15,7 +15,7 @@ import shutil
 import signal
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -94,7 +94,6 @@ class RunResult:
     wall_time: float
     agent: MultiTaskSAC | None = None
     stopped_by_signal: int | None = None
-    history: list[dict[str, Any]] = field(default_factory=list)
 
 
 class _StopFlag:
@@ -146,9 +145,8 @@ def _restore_rng(state: dict[str, Any], np_rng: np.random.Generator) -> None:
 class MetricsLog:
     """``metrics.csv``, rewritten atomically on every row, so it never holds a partial line."""
 
-    def __init__(self, path: Path, tasks: list[str]) -> None:
+    def __init__(self, path: Path) -> None:
         self.path = path
-        self.tasks = tasks
         self.rows: list[dict[str, Any]] = []
 
     def load(self, up_to_env_steps: int) -> None:
@@ -261,10 +259,10 @@ def train(
     agent = MultiTaskSAC(config.agent, num_tasks, OBS_DIM, ACTION_DIM)
     capacity = max(1, config.buffer_size // num_tasks)
     buffer = TaskReplayBuffer(num_tasks, capacity, OBS_DIM, ACTION_DIM, device)
-    metrics = MetricsLog(run_dir / METRICS_FILE, tasks)
+    metrics = MetricsLog(run_dir / METRICS_FILE)
     env_steps = updates = 0
     if ckpt is not None:
-        agent = agent_from_checkpoint(ckpt, run_dir)
+        agent = agent_from_checkpoint(ckpt, run_dir, device)
         env_steps, updates = ckpt["env_steps"], ckpt["updates"]
         _restore_rng(ckpt["rng"], np_rng)
         if "buffer" in ckpt:
@@ -276,10 +274,6 @@ def train(
         metrics.load(0)
     write_run_config(run_dir, config, tasks, device)
     agent.to(device)
-    if ckpt is not None:  # optimiser state follows the parameters to the device
-        agent.make_optimizers()
-        for name, opt in agent.optimizers().items():
-            opt.load_state_dict(ckpt["optimizers"][name])
 
     envs = make_vector_env(tasks, config.env, config.seed)
     eval_envs = make_vector_env(tasks, config.env, config.seed)
@@ -373,7 +367,7 @@ def train(
                 metrics.append(row)
                 _log_extremes(run_dir, row, tasks, config.agent.variant)
                 checkpoint()
-                result.success, result.history = success, metrics.rows
+                result.success = success
                 last_success = float(success.mean())
                 bar.set_postfix_str(f"success={last_success:.2f}")
                 clock.mark("eval")
