@@ -29,8 +29,8 @@ SMALL_WORK = 1 << 25
 """Multiply-adds per layer (samples × widest layer²) up to which `MultiTaskSAC.act` and
 `MultiTaskSAC.update` run their CPU ops on one thread: such ops are too small to gain from
 more, and on a busy machine every parallel region can wait milliseconds for a core. The
-`quick` preset (384 × 256²) falls under it: on an idle 2-core CPU it trained at 163 env
-steps/s on one thread against 101 on two."""
+`quick` preset (384 × 128²) falls under it; at 384 × 256² on an idle 2-core CPU, training
+ran at 163 env steps/s on one thread against 101 on two."""
 
 
 def build_network(cfg: AgentConfig, num_tasks: int, in_dim: int, out_dim: int) -> nn.Module:

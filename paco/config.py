@@ -83,14 +83,17 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
+    # Three tasks that multi-task SAC learns within this budget on a 2-core CPU. The paper's
+    # transfer base set (reach, door-open, drawer-open) learned only reach in 240k steps there;
+    # drawer-close is left out because `paco extend` demonstrates it as the new task.
     "quick": TrainConfig(
-        env=EnvConfig(tasks=("reach-v3", "door-open-v3", "drawer-open-v3")),
-        agent=AgentConfig(num_groups=3, hidden=(256, 256), batch_size=384),
-        total_steps=240_000,
+        env=EnvConfig(tasks=("reach-v3", "handle-press-v3", "window-close-v3")),
+        agent=AgentConfig(num_groups=3, hidden=(128, 128), batch_size=384),
+        total_steps=300_000,
         exploration_steps=1500,
-        buffer_size=240_000,
-        eval_every=24_000,
-        eval_episodes=5,
+        buffer_size=300_000,
+        eval_every=30_000,
+        eval_episodes=10,
     ),
     "smoke": TrainConfig(
         env=EnvConfig(tasks=("reach-v3", "push-v3"), episode_length=50),
