@@ -1,7 +1,7 @@
 """``paco bench``: what PaCo costs, against a plain MLP, Multi-Task SAC and raw env stepping.
 
 Cases, each at ``paper`` size (MT10: 10 tasks × 128, hidden [400, 400, 400], K = 5),
-``quick`` size (the ``quick`` preset: 3 tasks × 128, [256, 256], K = 3) or ``tiny`` (the
+``quick`` size (the ``quick`` preset: 3 tasks × 128, [128, 128], K = 3) or ``tiny`` (the
 ``smoke`` preset, for tests):
 
 - ``layer``: forward + backward of the critic-shaped compositional MLP in its grouped form,

@@ -120,15 +120,16 @@ def test_precedence_preset_toml_set_flags(tmp_path):
     assert cfg.agent.batch_size == preset("quick").agent.batch_size
 
 
-def test_overrides_parse_types():
+def test_overrides_parse_types(tmp_path):
     cfg = apply_overrides(preset("smoke"), parse_set(["agent.hidden=[8,9]", "save_buffer=true",
                                                      "total_steps=1e4", "agent.tau=0.01"]))
     assert cfg.agent.hidden == (8, 9) and cfg.save_buffer is True
     assert cfg.total_steps == 10_000 and cfg.agent.tau == 0.01
     with pytest.raises(PacoError, match="section"):
         apply_overrides(cfg, {"agent": "x"})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[agent]\nnum_groups = = 3\n")
     with pytest.raises(PacoError, match="not valid TOML"):
-        bad = __import__("pathlib").Path(__file__).with_name("conftest.py")
         load_toml(bad)
 
 
