@@ -228,7 +228,6 @@ class Stage:
 
     task: str
     decision: str
-    success: float
     num_groups_before: int
     num_groups_after: int
 
@@ -271,23 +270,17 @@ def load_extension(path: Path) -> Extension:
     if not isinstance(data, dict) or not isinstance(data.get("stages"), list) or not data["stages"]:
         raise PacoError(f"{file} has no 'stages' list")
     stages = [_stage(file, i, s) for i, s in enumerate(data["stages"])]
-    if "forgetting_matrix" in data:
-        tasks, labels, success = _matrix(file, data["forgetting_matrix"])
-    else:
-        tasks, labels, success = _matrix_from_stages(file, data["stages"])
+    tasks, labels, success = _matrix(file, _need(file, data, "forgetting_matrix", "the report"))
     if np.nanmax(np.append(success, 0.0)) > 1.0 or np.nanmin(np.append(success, 0.0)) < 0.0:
         raise PacoError(f"{file}: success values must be fractions in [0, 1]")
     return Extension(file, stages, tasks, labels, success)
 
 
-def _need(file: Path, obj: Any, key: str, where: str, alias: str | None = None) -> Any:
-    """``obj[key]`` (or ``obj[alias]``); missing, it is an error naming the key and where."""
+def _need(file: Path, obj: Any, key: str, where: str) -> Any:
+    """``obj[key]``; missing, it is an error naming the key and where."""
     if isinstance(obj, dict) and key in obj:
         return obj[key]
-    if isinstance(obj, dict) and alias in obj:
-        return obj[alias]
-    also = f" (or '{alias}')" if alias else ""
-    raise PacoError(f"{file}: {where} has no '{key}'{also}")
+    raise PacoError(f"{file}: {where} has no '{key}'")
 
 
 def _stage(file: Path, i: int, s: Any) -> Stage:
@@ -296,9 +289,8 @@ def _stage(file: Path, i: int, s: Any) -> Stage:
         return Stage(
             task=str(_need(file, s, "task", where)),
             decision=str(_need(file, s, "decision", where)),
-            success=float(_need(file, s, "success", where)),
-            num_groups_before=int(_need(file, s, "num_groups_before", where, "k_before")),
-            num_groups_after=int(_need(file, s, "num_groups_after", where, "k_after")),
+            num_groups_before=int(_need(file, s, "k_before", where)),
+            num_groups_after=int(_need(file, s, "k_after", where)),
         )
     except (TypeError, ValueError) as e:
         raise PacoError(f"{file}: {where} has a value of the wrong type ({e})") from None
@@ -321,20 +313,6 @@ def _matrix(file: Path, fm: Any) -> tuple[list[str], list[str], np.ndarray]:
                         f"{success.shape[1] if success.ndim == 2 else 0}, expected "
                         f"{len(labels)} stages × {len(tasks)} tasks")
     return tasks, labels, success
-
-
-def _matrix_from_stages(file: Path, stages: list[Any]) -> tuple[list[str], list[str], np.ndarray]:
-    """Without a ``forgetting_matrix``, rebuild it from each stage's ``old_task_success``."""
-    rows = []
-    for i, s in enumerate(stages):
-        old = s.get("old_task_success") if isinstance(s, dict) else None
-        if not isinstance(old, dict):
-            raise PacoError(f"{file} has no 'forgetting_matrix', and stages[{i}] has no "
-                            "'old_task_success' to rebuild it from")
-        rows.append({**old, s["task"]: s["success"]})
-    tasks = list(dict.fromkeys(t for row in rows for t in row))
-    success = np.array([[_fraction(row.get(t)) for t in tasks] for row in rows], dtype=float)
-    return tasks, [str(s["task"]) for s in stages], success
 
 
 DATA_DIR = Path(__file__).parent / "data"

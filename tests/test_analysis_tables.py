@@ -232,35 +232,17 @@ def test_continual_views(tmp_path, capsys):
     assert np.isnan(table.loc["drawer-close-v3", "window-open-v3"])
 
 
-def test_continual_without_matrix_rebuilds_it_from_stages(tmp_path, capsys):
-    stages = [
-        {"task": "drawer-close-v3", "decision": "subspace", "success": 0.9, "env_steps": 1000,
-         "num_groups_before": 3, "num_groups_after": 3,
-         "old_task_success": {"reach-v3": 1.0, "door-open-v3": 0.8}},
-        {"task": "window-open-v3", "decision": "grown", "success": 0.7, "env_steps": 2000,
-         "num_groups_before": 3, "num_groups_after": 4,
-         "old_task_success": {"reach-v3": 0.9, "door-open-v3": 0.8, "drawer-close-v3": 0.6}},
-    ]
-    (tmp_path / "extension.json").write_text(json.dumps({"stages": stages}))
-    rc, _, _ = analyze(capsys, "--continual", str(tmp_path / "extension.json"))
-    assert rc == 0
-    table = pd.read_csv(tmp_path / "analysis" / "forgetting.csv", index_col=0)
-    assert list(table.columns) == ["reach-v3", "door-open-v3", "drawer-close-v3", "window-open-v3"]
-    assert table.loc["window-open-v3"].tolist() == [90.0, 80.0, 60.0, 70.0]
-    del stages[1]["old_task_success"]
-    (tmp_path / "extension.json").write_text(json.dumps({"stages": stages}))
-    rc, _, err = analyze(capsys, "--continual", str(tmp_path))
-    one_line_error(rc, err, "no 'forgetting_matrix', and stages[1] has no 'old_task_success'")
-
-
 @pytest.mark.parametrize(("drop", "message"), [
-    ("k_after", "stages[1] has no 'num_groups_after' (or 'k_after')"),
+    ("k_after", "stages[1] has no 'k_after'"),
+    ("forgetting_matrix", "the report has no 'forgetting_matrix'"),
     ("forgetting_matrix.success", "forgetting_matrix has no 'success'"),
 ])
 def test_continual_names_the_missing_key(tmp_path, capsys, drop, message):
     report = json.loads(json.dumps(EXTENSION))
     if drop == "k_after":
         del report["stages"][1]["k_after"]
+    elif drop == "forgetting_matrix":
+        del report["forgetting_matrix"]
     else:
         del report["forgetting_matrix"]["success"]
     (tmp_path / "extension.json").write_text(json.dumps(report))
