@@ -165,17 +165,25 @@ class _Planner:
         return jobs
 
     @functools.cached_property
-    def checkpoints(self) -> list[Checkpoint]:
-        """--checkpoint's checkpoints, or the newest run's; under --all, none is not an error."""
+    def _checkpoints(self) -> list[Checkpoint] | PacoError:
         from analysis.loader import load_checkpoints
 
         try:
             return load_checkpoints(self.args.checkpoint)
         except PacoError as e:
-            if self.args.checkpoint or not self.args.all or self.explicit & {"pca", "heatmap"}:
+            if self.args.checkpoint:
                 raise
-            print(f"note: skipping the checkpoint views: {e}", file=sys.stderr)
+            return e
+
+    def checkpoints(self, views: set[str]) -> list[Checkpoint]:
+        """--checkpoint's checkpoints, or the newest run's. With none, each of ``views`` is
+        skipped: an error for a view named on the command line, a note under --all."""
+        loaded = self._checkpoints
+        if isinstance(loaded, PacoError):
+            for view in sorted(views):
+                self.skip(view, str(loaded))
             return []
+        return loaded
 
     def checkpoint_out(self, ck: Checkpoint, checkpoints: list[Checkpoint]) -> Path:
         if self.args.out is None:
@@ -187,8 +195,9 @@ class _Planner:
         from analysis import heatmap, pca
 
         jobs = []
-        for ck in self.checkpoints:
-            out = self.checkpoint_out(ck, self.checkpoints)
+        checkpoints = self.checkpoints(wanted & {"heatmap", "pca"})
+        for ck in checkpoints:
+            out = self.checkpoint_out(ck, checkpoints)
             for view, module in (("heatmap", heatmap), ("pca", pca)):
                 if view not in wanted:
                     continue
@@ -210,7 +219,7 @@ class _Planner:
             self.skip("video", reason)
             return []
         if self.args.video in (None, _NEWEST):
-            targets = self.checkpoints
+            targets = self.checkpoints({"video"})
         else:
             targets = load_checkpoints([Path(self.args.video)])
         a = self.args
@@ -229,7 +238,10 @@ class _Planner:
             runs = find_runs(self.args.runs)
         else:  # the run folders of the checkpoints
             try:
-                runs = [load_run(f) for f in dict.fromkeys(c.run_dir for c in self.checkpoints)]
+                loaded = self._checkpoints
+                if isinstance(loaded, PacoError):
+                    raise loaded
+                runs = [load_run(f) for f in dict.fromkeys(c.run_dir for c in loaded)]
             except PacoError as e:
                 for view in sorted(wanted & {"tables", "curves"}):
                     self.skip(view, f"{e} (or pass --runs DIR)")
@@ -256,7 +268,7 @@ class _Planner:
         if self.args.continual is not None:
             sources = [find_extension(self.args.continual)]
         else:  # under --all: reports beside the checkpoints, if any
-            sources = [ck.run_dir / EXTENSION_FILE for ck in self.checkpoints
+            sources = [ck.run_dir / EXTENSION_FILE for ck in self.checkpoints({"continual"})
                        if (ck.run_dir / EXTENSION_FILE).exists()]
             if not sources:
                 self.skip("continual", f"no {EXTENSION_FILE} in the checkpoints' run folders "

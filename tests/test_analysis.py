@@ -149,3 +149,24 @@ def test_cli_module_is_cheap_to_import():
             "print([m for m in ('matplotlib', 'pandas', 'sklearn', 'torch') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("view", ["--tables", "--video", "--pca"])
+def test_all_with_a_named_view_and_no_checkpoint_is_an_error(tmp_path, monkeypatch, capsys, view):
+    """Under --all, views without inputs are skipped with a note; a named one is an error."""
+    monkeypatch.chdir(tmp_path)
+    rc, printed, err = analyze(capsys, "--all", view)
+    expected = video.problem() if view == "--video" and video.problem() else "no checkpoints under"
+    *notes, last = err.strip().splitlines()
+    assert rc == 2 and printed == [] and "Traceback" not in err
+    assert last.startswith("paco analyze: error:") and expected in last
+    assert all(line.startswith("note: skipping --") for line in notes)
+
+
+def test_all_alone_without_inputs_writes_only_the_papers_views(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    rc, printed, err = analyze(capsys, "--all")
+    assert rc == 0
+    assert printed and all(p.startswith("paco-paper/") for p in printed)
+    for view in ("pca", "heatmap", "tables", "curves"):
+        assert f"note: skipping --{view}: no checkpoints" in err
