@@ -89,7 +89,8 @@ def test_cmaes_growth_keeps_old_actions_bit_identical(smoke, tmp_path):
     assert stage["search"]["generations"] >= 1
     assert (stage["k_before"], stage["k_after"]) == (2, 4)
     by_path = stage["old_tasks"]["action_diff_by_path"]
-    assert by_path["all_tasks_batch"] == by_path["one_task_batch"] == 0.0
+    assert set(by_path) == {"all_tasks_batch", "all_tasks_step", "one_task_batch", "one_task_step"}
+    assert set(by_path.values()) == {0.0} and stage["old_tasks"]["max_abs_action_diff"] == 0.0
     assert stage["old_tasks"]["success_after"] == stage["old_tasks"]["success_before"]
     assert hashlib.sha256(old_file.read_bytes()).hexdigest() == digest  # old run untouched
 
@@ -140,14 +141,15 @@ def test_growth_starts_at_best_point_and_adam_leaves_old_groups_alone(fused):
         assert torch.equal(grown.deterministic(obs, one_hot),
                            agent.actor.deterministic(obs, w_best))
     freeze_old_groups(grown, 2)
+    start = [layer.weight[2:].detach().clone() for layer in comp_layers(grown)]
     opt = torch.optim.Adam(grown.parameters(), lr=1e-2, fused=fused)
     for _ in range(5):
         opt.zero_grad()
         grown.sample(obs, torch.tensor([0.3, 0.2, 1.0, 0.5]))[1].sum().backward()
         opt.step()
-    for old, new in zip(comp_layers(agent.actor), comp_layers(grown), strict=True):
+    for old, new, first in zip(comp_layers(agent.actor), comp_layers(grown), start, strict=True):
         assert torch.equal(new.weight[:2], old.weight) and torch.equal(new.bias[:2], old.bias)
-        assert not torch.equal(new.weight[2:], old.weight[:2].sum(0).expand(2, -1, -1))
+        assert not torch.equal(new.weight[2:], first)  # the new groups did train
 
 
 def _reach_skill_checkpoint(path: Path) -> Path:
@@ -245,8 +247,7 @@ def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path)
     assert rows[0][:2] == rows[1][:2] == rows[2][:2] and rows[1][2] == rows[2][2]
     assert [s["k_after"] for s in record["stages"]] == [3, 4]
     assert list(record["stages"][1]["old_tasks"]["success_before"]) == tasks[:3]
-    assert all(s["old_tasks"]["action_diff_by_path"]["all_tasks_batch"] == 0.0
-               for s in record["stages"])
+    assert all(s["old_tasks"]["max_abs_action_diff"] == 0.0 for s in record["stages"])
     assert set(record["forward_transfer"]["per_task"]) == set(tasks[2:])
     assert record["stages"][0]["forward_transfer"] is not None
     assert paco.load(out).tasks == tasks
