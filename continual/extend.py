@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from continual.options import EVAL_SEED, ExtendOptions
+from continual.options import ExtendOptions
 from continual.report import Curve, forward_transfer
 from continual.sac import TaskLearner
 from continual.scoring import Scorer
@@ -33,7 +33,7 @@ from paco.checkpoint import (
     run_checkpoints,
     save_checkpoint,
 )
-from paco.config import TrainConfig, from_dict, to_dict
+from paco.config import EVAL_SEED, TrainConfig, from_dict, to_dict
 from paco.envs import make_vector_env, metaworld_settings, resolve_tasks, short_name
 from paco.errors import PacoError
 from paco.evaluate import evaluate
@@ -113,8 +113,9 @@ def prepare_out(out: Path, base: Base) -> None:
 
 def success_table(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str],
                   episodes: int) -> tuple[np.ndarray, torch.Tensor]:
-    """Per-task success, as ``paco eval --seed 12345`` measures it, and the observations the
-    policies visited, (T, steps, 39): the probe for the next stage's forgetting check."""
+    """Per-task success, as ``paco eval`` measures it (its default seed, EVAL_SEED), and the
+    observations the policies visited, (T, steps, 39): the probe for the next stage's
+    forgetting check."""
     envs = make_vector_env(tasks, config.env, config.seed)
     seen: list[torch.Tensor] = []
 

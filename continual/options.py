@@ -17,9 +17,6 @@ SEQUENCES: dict[str, tuple[str, ...]] = {
     ),
 }
 
-EVAL_SEED = 12345
-"""Seed of the per-task success tables; ``paco eval`` uses the same one by default, so
-``paco eval --checkpoint OUT --episodes E`` reproduces them."""
 
 
 @dataclass(frozen=True)

@@ -92,11 +92,14 @@ def add_train_options(p: argparse._ActionsContainer, *,
 
 
 def _eval_parser(sub: argparse._SubParsersAction) -> None:
+    from paco.config import EVAL_SEED
+
     p = sub.add_parser("eval", help="evaluate a checkpoint: per-task success table")
     p.add_argument("--checkpoint", type=Path,
                    help="checkpoint file or run folder (default: newest under checkpoints/)")
     p.add_argument("--episodes", type=int, help="episodes per task (default: the run's)")
-    p.add_argument("--seed", type=int, default=12345, help="evaluation seed")
+    p.add_argument("--seed", type=int, default=EVAL_SEED,
+                   help=f"evaluation seed (default: {EVAL_SEED})")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
 

@@ -17,6 +17,9 @@ from typing import Any
 from paco.errors import PacoError
 
 VARIANTS = ("paco", "maskout", "vanilla", "mtsac")
+EVAL_SEED = 12345
+"""Default reset seed of `paco eval`; `paco extend` scores its success tables with it too, so
+``paco eval --checkpoint OUT --episodes E`` reproduces them."""
 
 
 @dataclass(frozen=True)
