@@ -263,7 +263,8 @@ class _Planner:
 
     def continual_jobs(self) -> list[_Job]:
         from analysis import continual
-        from analysis.loader import EXTENSION_FILE, find_extension, load_extension
+        from analysis.loader import find_extension, load_extension
+        from paco.checkpoint import EXTENSION_FILE
 
         if self.args.continual is not None:
             sources = [find_extension(self.args.continual)]

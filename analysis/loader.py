@@ -17,7 +17,13 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from paco.checkpoint import CONFIG_FILE, METRICS_FILE, latest_run, resolve_checkpoint
+from paco.checkpoint import (
+    CONFIG_FILE,
+    EXTENSION_FILE,
+    METRICS_FILE,
+    latest_run,
+    resolve_checkpoint,
+)
 from paco.envs import BENCHMARKS, short_name
 from paco.errors import PacoError
 from paco.policy import Policy, load
@@ -30,7 +36,6 @@ METHOD_NAMES = {
 }
 """The paper's name for each ``agent.variant`` (Tables 4-6 and Figure 5)."""
 
-EXTENSION_FILE = "extension.json"
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from continual.stage import StageOutcome, learn_task
 from paco.agent import MultiTaskSAC
 from paco.checkpoint import (
     CONFIG_FILE,
+    EXTENSION_FILE,
     atomic_write_json,
     checkpoint_name,
     run_checkpoints,
@@ -40,7 +41,6 @@ from paco.evaluate import evaluate
 from paco.policy import agent_from_checkpoint, load_checkpoint
 from paco.train import rng_state, seed_everything, versions
 
-REPORT_FILE = "extension.json"
 SCORE_SEED = 2_000_003
 """Offset of the reset seed of the scoring episodes (kept apart from the success tables')."""
 
@@ -261,7 +261,7 @@ def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base: Ba
         "extended_from": str(base.file),
     })
     record["checkpoint"] = str(path)
-    atomic_write_json(out / REPORT_FILE, record)
+    atomic_write_json(out / EXTENSION_FILE, record)
 
 
 def _learn_stage(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], task: str,
@@ -324,7 +324,7 @@ def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         "eval_seed": EVAL_SEED,
         "stages": [],
         "forgetting_matrix": {"tasks": all_tasks, "stages": ["base"], "success": matrix_rows},
-        "report": str(out / REPORT_FILE),
+        "report": str(out / EXTENSION_FILE),
     }
     env_steps, updates = int(base.ckpt["env_steps"]), int(base.ckpt["updates"])
     for i, task in enumerate(new_tasks):

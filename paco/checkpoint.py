@@ -26,6 +26,8 @@ SUFFIX = ".ckpt"
 DEFAULT_ROOT = Path("checkpoints")
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
+EXTENSION_FILE = "extension.json"
+"""The report `paco extend` writes in its run folder."""
 
 
 def _umask() -> int:
