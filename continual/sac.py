@@ -11,11 +11,12 @@ import copy
 from collections.abc import Callable
 from dataclasses import replace
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from paco.agent import Actor, MultiTaskSAC, TwinCritic
+from paco.agent import Actor, MultiTaskSAC, TwinCritic, one_blas_thread
 from paco.buffer import TaskReplayBuffer
 from paco.config import AgentConfig, EnvConfig
 from paco.envs import ACTION_DIM, OBS_DIM, make_vector_env, true_next_obs
@@ -48,13 +49,13 @@ class TaskLearner:
         self.envs = make_vector_env([task], env, env_seed)
         self.buffer = TaskReplayBuffer(1, capacity, OBS_DIM, ACTION_DIM)
         self.obs, _ = self.envs.reset(seed=[reset_seed])
+        self.rng = np.random.default_rng(reset_seed)
         self.batch = batch
         self.warmup = max(1, warmup)
         self.updates = 0
 
     def step(self, view: MultiTaskSAC) -> None:
-        x = torch.as_tensor(self.obs, dtype=torch.float32)[:, None]
-        action = view.act(x)[:, 0].numpy()
+        action = view.explore(self.obs, self.rng)
         next_obs, reward, terminated, _, info = self.envs.step(action)
         self.buffer.add(obs=self.obs, action=action, reward=reward,
                         next_obs=true_next_obs(next_obs, info), done=terminated)
@@ -67,11 +68,12 @@ class TaskLearner:
             evaluate: Callable[[int], bool], bar: tqdm) -> int:
         """Up to ``steps`` env steps; ``evaluate(step)`` runs every ``eval_every`` steps and at
         the end, and stops the run by returning True. Returns the steps taken."""
-        for step in range(1, steps + 1):
-            self.step(view)
-            bar.update(1)
-            if (step % eval_every == 0 or step == steps) and evaluate(step):
-                return step
+        with one_blas_thread():
+            for step in range(1, steps + 1):
+                self.step(view)
+                bar.update(1)
+                if (step % eval_every == 0 or step == steps) and evaluate(step):
+                    return step
         return steps
 
     def close(self) -> None:

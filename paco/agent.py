@@ -15,10 +15,13 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from threadpoolctl import threadpool_limits
 from torch import Tensor, nn
 
 from paco.config import AgentConfig
@@ -39,6 +42,12 @@ def build_network(cfg: AgentConfig, num_tasks: int, in_dim: int, out_dim: int) -
     return CompositionalMLP(in_dim, list(cfg.hidden), out_dim, cfg.num_groups)
 
 
+def squash_log_std(raw: Any, tanh: Callable[[Any], Any]) -> Any:
+    """The network's raw log-std output mapped smoothly into [LOG_STD_MIN, LOG_STD_MAX]
+    (a torch tensor with ``torch.tanh``, an array with ``np.tanh``)."""
+    return LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (tanh(raw) + 1)
+
+
 class Actor(nn.Module):
     """A tanh-Gaussian policy; ``net(obs, w)`` gives the mean and log-std of each action."""
 
@@ -48,9 +57,8 @@ class Actor(nn.Module):
         self.action_dim = action_dim
 
     def forward(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-        mean, log_std = self.net(obs, w).split(self.action_dim, dim=-1)
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
-        return mean, log_std
+        mean, raw_log_std = self.net(obs, w).split(self.action_dim, dim=-1)
+        return mean, squash_log_std(raw_log_std, torch.tanh)
 
     def sample(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         """A reparameterised action in [-1, 1] and its log-probability."""
@@ -92,6 +100,13 @@ def _one_thread() -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
+def one_blas_thread() -> contextlib.AbstractContextManager[Any]:
+    """NumPy's BLAS on one thread inside the block: the env loops around `NumpyActor` hold it,
+    so that its small matmuls do not spin a second thread against torch's (at paper size
+    NumPy's OpenBLAS otherwise doubles the CPU time of acting for no gain in wall time)."""
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 @contextlib.contextmanager
 def _frozen(module: nn.Module) -> Iterator[None]:
     """Parameters that do not require grad inside the block, as they were after it."""
@@ -126,6 +141,7 @@ class MultiTaskSAC(nn.Module):
         self.log_alpha = nn.Parameter(torch.full((num_tasks,), math.log(cfg.init_alpha)))
         self.register_buffer("extreme_counts", torch.zeros(num_tasks, dtype=torch.long))
         self.make_optimizers()
+        self.numpy_actor = NumpyActor(self)
 
     @property
     def masks_extremes(self) -> bool:
@@ -171,6 +187,17 @@ class MultiTaskSAC(nn.Module):
             if deterministic:
                 return torch.tanh(mean)
             return torch.tanh(mean + log_std.exp() * torch.randn_like(mean))
+
+    def explore(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Exploration actions ``(T, A)`` for one observation per task ``(T, obs_dim)``.
+
+        The draw of `act`, made in NumPy on CPU (see `NumpyActor`) with its noise from
+        ``rng``; on a GPU it is `act` itself, with torch's noise.
+        """
+        if self.log_alpha.device.type != "cpu":
+            x = torch.as_tensor(obs, dtype=torch.float32, device=self.log_alpha.device)[:, None]
+            return self.act(x)[:, 0].cpu().numpy()
+        return self.numpy_actor.sample(np.asarray(obs, dtype=np.float32), rng)
 
     def _threads_for(self, obs: Tensor) -> contextlib.AbstractContextManager[None]:
         """One CPU thread for work up to `SMALL_WORK` per layer, else torch's setting."""
@@ -277,6 +304,59 @@ class MultiTaskSAC(nn.Module):
         for key in ("exp_avg", "exp_avg_sq"):
             if key in state:
                 state[key].masked_fill_(reset, 0.0)
+
+
+class NumpyActor:
+    """The actor's forward for one sample per task in NumPy, on zero-copy views of the agent.
+
+    The trainer acts on T samples per env step. In torch that forward is mostly per-op
+    dispatch, and the dispatch also evicts MuJoCo's working set from the core's caches: on
+    the quick preset a torch act took 0.14 ms and made the env step after it 0.3 ms slower;
+    this takes 0.03 ms and adds 0.05 ms (``paco bench --case collect``). It computes what
+    `CompositionalMLP` (one-sample path) or `OneHotMLP` and `Actor` compute. The views share
+    memory with the parameters, so in-place optimiser steps show at once; they are rebuilt
+    when a parameter tensor is replaced (``paco extend`` growing Φ).
+    """
+
+    def __init__(self, agent: MultiTaskSAC) -> None:
+        self.agent = agent
+        self._key: list[int] = []
+        self._views: list[np.ndarray] = []
+
+    def views(self) -> list[np.ndarray]:
+        """W (or the one-hot table), then the actor network's parameters in module order."""
+        net = self.agent.actor.net
+        layers = net.layers if isinstance(net, CompositionalMLP) else net.net[::2]
+        tensors = [self.agent.composition]
+        for layer in layers:
+            tensors += (layer.weight, layer.bias)
+        key = [t.data_ptr() for t in tensors]  # the views keep old storage alive: no reuse
+        if key != self._key:
+            self._views = [t.detach().numpy() for t in tensors]
+            self._key = key
+        return self._views
+
+    def mean_and_log_std(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The Gaussian's mean and log-std ``(T, A)`` for float32 observations ``(T, obs)``."""
+        w, *params = self.views()
+        layers = list(zip(params[0::2], params[1::2], strict=True))
+        compositional = isinstance(self.agent.actor.net, CompositionalMLP)
+        x = obs if compositional else np.concatenate([obs, w], axis=1)
+        for i, (weight, bias) in enumerate(layers):
+            if compositional:  # x V_k + b_k for every group k, mixed with the task's w
+                x = np.einsum("tk,kto->to", w, np.matmul(x, weight) + bias[:, None])
+            else:  # nn.Linear stores (out, in)
+                x = x @ weight.T + bias
+            if i < len(layers) - 1:
+                np.maximum(x, 0, out=x)
+        a = self.agent.actor.action_dim
+        return x[:, :a], squash_log_std(x[:, a:], np.tanh)
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """tanh(mean + std · ε), ε ~ N(0, 1) from ``rng``: `Actor.sample`'s action."""
+        mean, log_std = self.mean_and_log_std(obs)
+        noise = rng.standard_normal(mean.shape, dtype=np.float32)
+        return np.tanh(mean + np.exp(log_std) * noise)
 
 
 class GraphedUpdate:

@@ -363,10 +363,11 @@ def raw_vector_env(cfg: TrainConfig, seed: int) -> gym.vector.VectorEnv:
 
 
 def _bench_collect(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+    import numpy as np
     import torch
 
+    from paco.agent import one_blas_thread
     from paco.envs import make_vector_env, task_list
-    from paco.train import collect_actions
 
     cfg = _config(args.size, args.vector_strategy)
     torch.manual_seed(0)
@@ -377,10 +378,11 @@ def _bench_collect(args: argparse.Namespace, device: torch.device) -> dict[str, 
     state = {"obs": envs.reset(seed=cfg.seed)[0]}
     raw.reset(seed=cfg.seed)
     raw.action_space.seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
 
     def trainer_step(agent: MultiTaskSAC) -> Callable[[], None]:
         def step() -> None:
-            state["obs"] = envs.step(collect_actions(agent, state["obs"], device))[0]
+            state["obs"] = envs.step(agent.explore(state["obs"], rng))[0]
         return step
 
     def raw_step() -> None:
@@ -389,9 +391,10 @@ def _bench_collect(args: argparse.Namespace, device: torch.device) -> dict[str, 
     sides = {name: trainer_step(agent) for name, agent in agents.items()} | {"raw": raw_step}
     shape = {"tasks": _num_tasks(cfg), "vector_strategy": cfg.env.vector_strategy}
     try:
-        out = _timed(args, device, sides,
-                     {"ratio": ("raw", "trainer"), "ratio_mtsac": ("raw", "trainer_mtsac")},
-                     shape=shape)
+        with one_blas_thread():
+            out = _timed(args, device, sides,
+                         {"ratio": ("raw", "trainer"), "ratio_mtsac": ("raw", "trainer_mtsac")},
+                         shape=shape)
     finally:
         envs.close()
         raw.close()

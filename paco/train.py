@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from paco.agent import MultiTaskSAC
+from paco.agent import MultiTaskSAC, one_blas_thread
 from paco.buffer import TaskReplayBuffer
 from paco.checkpoint import (
     CONFIG_FILE,
@@ -327,14 +327,14 @@ def train(
             old.unlink(missing_ok=True)
 
     clock = PhaseClock(timings, device)
-    with _StopFlag() as stop:
+    with _StopFlag() as stop, one_blas_thread():
         while vstep < total_vsteps and stop.signum is None:
             if (vstep + 1) % config.env.episode_length == 0:
                 pre_reset_env_rng = env_rng_state(envs)  # this step ends every episode
             if vstep < config.exploration_steps:
                 actions = np_rng.uniform(-1.0, 1.0, (num_tasks, ACTION_DIM)).astype(np.float32)
             else:
-                actions = collect_actions(agent, obs, device)
+                actions = agent.explore(obs, np_rng)
             clock.mark("act")
             next_obs, reward, terminated, truncated, info = envs.step(actions)
             clock.mark("env")
@@ -382,12 +382,6 @@ def train(
     result.agent = agent
     result.wall_time = time.time() - start
     return result
-
-
-def collect_actions(agent: MultiTaskSAC, obs: np.ndarray, device: torch.device) -> np.ndarray:
-    """The actor's exploration actions ``(T, A)`` for one vector-env observation ``(T, obs)``."""
-    x = torch.as_tensor(obs, dtype=torch.float32, device=device)[:, None]
-    return agent.act(x)[:, 0].cpu().numpy()
 
 
 class PhaseClock:

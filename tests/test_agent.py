@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -172,3 +173,43 @@ def test_buffer_samples_balanced_and_grouped_by_task():
     restored = TaskReplayBuffer(T, 10, 39, 4)
     restored.load_state_dict(buf.state_dict())
     assert torch.equal(restored.data["obs"], buf.data["obs"]) and restored.pos == 3
+
+
+def _torch_draw(agent: MultiTaskSAC, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """`Actor`'s tanh-Gaussian action for one observation per task, with the given noise."""
+    with torch.no_grad():
+        mean, log_std = agent.actor(torch.from_numpy(obs)[:, None], agent.composition)
+        return torch.tanh(mean[:, 0] + log_std[:, 0].exp() * torch.from_numpy(noise)).numpy()
+
+
+def _explore_matches_torch(agent: MultiTaskSAC, seed: int) -> None:
+    obs = np.random.default_rng(seed).normal(size=(T, 39)).astype(np.float32)
+    noise = np.random.default_rng(seed).standard_normal((T, 4), dtype=np.float32)
+    actions = agent.explore(obs, np.random.default_rng(seed))
+    assert actions.shape == (T, 4) and actions.dtype == np.float32
+    np.testing.assert_allclose(actions, _torch_draw(agent, obs, noise), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("variant", ["paco", "mtsac"])
+def test_numpy_explore_draws_what_the_torch_actor_draws(variant):
+    agent = make_agent(variant)
+    with torch.no_grad():  # distinct groups and a spread of log-stds, as after training
+        for p in agent.actor.parameters():
+            p.normal_(0.0, 0.3)
+    _explore_matches_torch(agent, seed=0)
+    agent.update(make_batch())  # in-place optimiser steps show through the views
+    _explore_matches_torch(agent, seed=1)
+
+
+def test_numpy_explore_follows_replaced_parameters():
+    """``paco extend`` replaces Φ's tensors when it grows; the views must not go stale."""
+    agent = make_agent()
+    _explore_matches_torch(agent, seed=0)
+    layer = agent.actor.net.layers[1]
+    layer.weight = torch.nn.Parameter(torch.cat([layer.weight, torch.randn(1, 16, 16)]))
+    layer.bias = torch.nn.Parameter(torch.cat([layer.bias, torch.randn(1, 16)]))
+    for other in (agent.actor.net.layers[0], agent.actor.net.layers[2]):
+        other.weight = torch.nn.Parameter(torch.cat([other.weight, torch.zeros_like(other.weight[:1])]))
+        other.bias = torch.nn.Parameter(torch.cat([other.bias, torch.zeros_like(other.bias[:1])]))
+    agent.composition = torch.nn.Parameter(torch.cat([agent.composition, torch.ones(T, 1)], 1))
+    _explore_matches_torch(agent, seed=2)
