@@ -80,7 +80,7 @@ def _place_labels(ax: Axes, coords: np.ndarray, names: list[str]) -> None:
     taken = [Bbox.from_bounds(x - 4, y - 4, 8, 8) for x, y in pixels]
     frame = ax.get_window_extent(renderer)
     distances = np.linalg.norm(pixels[:, None] - pixels[None], axis=-1)
-    for i in np.argsort(np.sort(distances, axis=1)[:, 1] if len(pixels) > 1 else [0]):
+    for i in np.argsort(np.sort(distances, axis=1)[:, 1]):  # `problem` ensures ≥ 3 points
         best: tuple[float, int, Bbox] | None = None
         for j, (dx, dy, ha, va) in enumerate(_OFFSETS):
             text = ax.annotate(names[i], coords[i], xytext=(dx, dy), textcoords="offset points",

@@ -207,7 +207,6 @@ def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episode
             **found.stats,
         },
         "growth": None,
-        "search_success": found.score.success,
         "episodes": episodes,
         "steps": outcome.steps,
         "updates": outcome.updates,

@@ -26,12 +26,6 @@ def comp_layers(module: nn.Module) -> list[CompositionalLinear]:
     return [m for m in module.modules() if isinstance(m, CompositionalLinear)]
 
 
-def freeze(module: nn.Module) -> None:
-    """Stop all gradients into ``module``, and check that none can flow."""
-    module.requires_grad_(False)
-    assert not any(p.requires_grad for p in module.parameters()), "Φ is not frozen"
-
-
 @torch.no_grad()
 def grow(module: nn.Module, w: Tensor, groups: int, source: nn.Module | None = None) -> nn.Module:
     """A trainable copy of ``module`` with ``groups`` new groups per layer.

@@ -84,8 +84,3 @@ def snapshot(module: nn.Module) -> dict[str, Tensor]:
     """A detached copy of a module's state (to restore the best point later)."""
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
 
-
-def finite(module: nn.Module) -> bool:
-    """Whether every tensor of a module is finite (a diverged SAC run stops at once)."""
-    return all(bool(torch.isfinite(v).all()) for v in module.state_dict().values()
-               if v.is_floating_point())

@@ -17,7 +17,8 @@ from torch import Tensor
 
 from paco.agent import Actor
 from paco.config import EnvConfig
-from paco.envs import make_vector_env, step_success
+from paco.envs import env_rng_state, make_vector_env, restore_env_rng_state
+from paco.evaluate import rollouts
 
 
 @dataclass(frozen=True, order=True)
@@ -72,14 +73,14 @@ class Scorer:
         self.episodes = episodes
         self.reset_seed = reset_seed
         self.env_steps = 0
-        self._envs: dict[int, tuple[gym.vector.VectorEnv, Any]] = {}
+        self._envs: dict[int, tuple[gym.vector.VectorEnv, str]] = {}
 
-    def _copies(self, n: int) -> tuple[gym.vector.VectorEnv, Any]:
+    def _copies(self, n: int) -> tuple[gym.vector.VectorEnv, str]:
         if n not in self._envs:
             envs = make_vector_env([self.task] * n, self.env_cfg, self.env_seed)
             for _ in range(self.episodes):  # each reset draws the next goal
                 envs.reset()
-            self._envs[n] = (envs, envs.call("get_checkpoint")[0])
+            self._envs[n] = (envs, env_rng_state(envs))
         return self._envs[n]
 
     @torch.inference_mode()
@@ -87,24 +88,14 @@ class Scorer:
         """Scores of the points ``ws`` (N, K), in order."""
         n = ws.shape[0]
         envs, start = self._copies(n)
-        envs.call("load_checkpoint", [start])
-        obs, _ = envs.reset(seed=[self.reset_seed] * n)
-        solved_total = np.zeros(n)
-        returns = np.zeros(n)
-        for _ in range(self.episodes):
-            solved = np.zeros(n, dtype=bool)
-            finished = np.zeros(n, dtype=bool)
-            while not finished.all():
-                x = torch.as_tensor(obs, dtype=torch.float32)[:, None]
-                action = actor.deterministic(x, ws)[:, 0].numpy()
-                obs, reward, terminated, truncated, info = envs.step(action)
-                returns += np.where(finished, 0.0, reward)
-                solved |= step_success(info, n) & ~finished
-                finished |= terminated | truncated
-                self.env_steps += n
-            solved_total += solved
-        return [Score(float(s), float(r))
-                for s, r in zip(solved_total / self.episodes, returns / self.episodes, strict=True)]
+        restore_env_rng_state(envs, start)
+
+        def policy(obs: np.ndarray) -> np.ndarray:
+            return actor.deterministic(torch.as_tensor(obs, dtype=torch.float32)[:, None], ws)[:, 0].numpy()
+
+        out = rollouts(policy, envs, self.episodes, [self.reset_seed] * n)
+        self.env_steps += out.env_steps
+        return [Score(float(s), float(r)) for s, r in zip(out.success, out.mean_return, strict=True)]
 
     def close(self) -> None:
         for envs, _ in self._envs.values():

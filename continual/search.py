@@ -18,11 +18,11 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from continual.growth import freeze
 from continual.options import ExtendOptions
-from continual.sac import TaskLearner, finite, task_view
+from continual.sac import TaskLearner, task_view
 from continual.scoring import Score, Scorer, best_index, curve_point, reaches
 from paco.agent import Actor, MultiTaskSAC, TwinCritic
+from paco.checkpoint import first_non_finite
 
 
 @dataclass
@@ -63,8 +63,7 @@ def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: S
            make_learner: Callable[[], TaskLearner], bar: tqdm) -> SearchResult:
     """Score the candidates, then search from the best of them unless it already reaches
     the threshold (or ``search_steps`` is 0)."""
-    actor = copy.deepcopy(agent.actor)
-    freeze(actor)
+    actor = copy.deepcopy(agent.actor).requires_grad_(False)  # Φ stays as it is
     names, ws, log_alphas = candidates(agent, tasks)
     scores = scorer(actor, ws)
     best = best_index(scores)
@@ -93,7 +92,7 @@ def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, sc
     view = task_view(agent.cfg, result.actor, critic, result.w, result.log_alpha)
 
     def evaluate(step: int) -> bool:
-        if not finite(view):
+        if first_non_finite(view.state_dict()):
             result.diverged_at = step
             return True
         w = view.composition.detach()[0].clone()

@@ -21,10 +21,11 @@ from tqdm import tqdm
 
 from continual.growth import freeze_old_groups, grow, old_groups_equal, with_old_groups
 from continual.options import ExtendOptions
-from continual.sac import TaskLearner, finite, snapshot, task_view
+from continual.sac import TaskLearner, snapshot, task_view
 from continual.scoring import Score, Scorer, curve_point, reaches
 from continual.search import SearchResult, search
 from paco.agent import MultiTaskSAC
+from paco.checkpoint import first_non_finite
 from paco.envs import ACTION_DIM, OBS_DIM
 
 
@@ -102,7 +103,7 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
 
     def evaluate(step: int) -> bool:
         nonlocal best_state
-        if not finite(view):
+        if first_non_finite(view.state_dict()):
             out.diverged_at = step
             return True
         w_now = view.composition.detach()[0].clone()

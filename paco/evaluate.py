@@ -6,6 +6,7 @@ An episode counts as a success if ``info["success"]`` is 1 at any of its steps.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -16,22 +17,43 @@ PolicyFn = Callable[[np.ndarray], np.ndarray]
 """Maps observations ``(T, obs_dim)``, one row per task, to actions ``(T, action_dim)``."""
 
 
+@dataclass
+class Rollouts:
+    """Per env: the fraction of its episodes that succeeded and their mean return."""
+
+    success: np.ndarray
+    mean_return: np.ndarray
+    env_steps: int
+
+
+def rollouts(policy: PolicyFn, envs: gym.vector.VectorEnv, episodes: int,
+             seeds: list[int]) -> Rollouts:
+    """``episodes`` episodes in every sub-env, the first reset with ``seeds`` (one per env).
+
+    Envs that finish an episode early keep stepping (their steps are not counted) until every
+    env has finished it, so all envs run the same number of episodes.
+    """
+    n = envs.num_envs
+    successes, returns, steps = np.zeros(n), np.zeros(n), 0
+    obs, _ = envs.reset(seed=seeds)
+    for _ in range(episodes):
+        solved = np.zeros(n, dtype=bool)
+        finished = np.zeros(n, dtype=bool)
+        while not finished.all():
+            obs, reward, terminated, truncated, info = envs.step(policy(obs))
+            returns += np.where(finished, 0.0, reward)
+            solved |= step_success(info, n) & ~finished
+            finished |= terminated | truncated
+            steps += n
+        successes += solved
+    return Rollouts(successes / episodes, returns / episodes, steps)
+
+
 def evaluate(
     policy: PolicyFn, envs: gym.vector.VectorEnv, episodes: int, seed: int
 ) -> np.ndarray:
     """Success fraction per task, in [0, 1], over ``episodes`` episodes each."""
-    num_tasks = envs.num_envs
-    successes = np.zeros(num_tasks)
-    obs, _ = envs.reset(seed=[seed + i for i in range(num_tasks)])
-    for _ in range(episodes):
-        solved = np.zeros(num_tasks, dtype=bool)
-        finished = np.zeros(num_tasks, dtype=bool)
-        while not finished.all():
-            obs, _, terminated, truncated, info = envs.step(policy(obs))
-            solved |= step_success(info, num_tasks) & ~finished
-            finished |= terminated | truncated
-        successes += solved
-    return successes / episodes
+    return rollouts(policy, envs, episodes, [seed + i for i in range(envs.num_envs)]).success
 
 
 def format_table(tasks: list[str], success: np.ndarray) -> str:

@@ -14,13 +14,13 @@ import paco
 from continual.extend import action_drift, checkpoint_payload
 from continual.growth import comp_layers, freeze_old_groups, grow
 from continual.report import auc, forward_transfer, reference_curve
-from continual.scoring import Score, best_index, reaches
+from continual.scoring import Score, Scorer, best_index, reaches
 from continual.search import _ranks
 from continual.stage import assemble
 from paco.agent import MultiTaskSAC
 from paco.checkpoint import checkpoint_name, read_checkpoint, run_checkpoints, save_checkpoint
 from paco.cli import main
-from paco.config import apply_overrides, preset
+from paco.config import EnvConfig, apply_overrides, preset
 from paco.envs import ACTION_DIM, OBS_DIM
 
 
@@ -208,6 +208,26 @@ def test_decision_rules_ties_and_zero_success():
     assert reaches(0.8, 0.8) and not reaches(0.79, 0.8)
     assert reaches(0.0, 0.0)  # threshold 0: the best candidate always counts as solved
     assert not reaches(0.0, 1e-9)  # zero success everywhere with threshold > 0: grow
+
+
+def test_scorer_replays_the_same_episodes_on_every_call():
+    torch.manual_seed(0)
+    agent = MultiTaskSAC(preset("smoke").agent, 2, OBS_DIM, ACTION_DIM)
+    env = EnvConfig(tasks=("reach-v3",), episode_length=30)
+    scorer = Scorer("reach-v3", env, env_seed=3, episodes=2, reset_seed=11)
+    try:
+        ws = agent.composition.detach()
+        first, again = scorer(agent.actor, ws), scorer(agent.actor, ws)
+        alone = scorer(agent.actor, ws[1:])
+    finally:
+        scorer.close()
+    assert first == again  # same goals and resets: the very same returns
+    # each env copy plays the same episodes whatever N is (a batch of another size may
+    # round the actions differently in the last bit)
+    assert alone[0].success == first[1].success
+    assert alone[0].ret == pytest.approx(first[1].ret, rel=1e-6)
+    assert first[0].ret != first[1].ret  # the two w really act differently
+    assert scorer.env_steps == (2 + 2 + 1) * 2 * 30
 
 
 def test_forward_transfer_is_the_normalised_area_between_curves(tmp_path):
