@@ -34,12 +34,12 @@ from paco.checkpoint import (
     run_checkpoints,
     save_checkpoint,
 )
-from paco.config import EVAL_SEED, TrainConfig, from_dict, to_dict
-from paco.envs import make_vector_env, metaworld_settings, resolve_tasks, short_name
+from paco.config import EVAL_SEED, TrainConfig, from_dict
+from paco.envs import make_vector_env, resolve_tasks, short_name
 from paco.errors import PacoError
 from paco.evaluate import evaluate
 from paco.policy import agent_from_checkpoint, load_checkpoint
-from paco.train import rng_state, seed_everything, versions
+from paco.train import checkpoint_payload, run_record, seed_everything
 
 SCORE_SEED = 2_000_003
 """Offset of the reset seed of the scoring episodes (kept apart from the success tables')."""
@@ -224,22 +224,6 @@ def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episode
     return record
 
 
-def checkpoint_payload(agent: MultiTaskSAC, config: TrainConfig, env_steps: int, updates: int,
-                       np_rng: np.random.Generator) -> dict[str, Any]:
-    """A checkpoint with the keys ``paco train`` writes (optimiser state starts afresh)."""
-    return {
-        "format": 1,
-        "tasks": list(config.env.tasks),
-        "config": to_dict(config),
-        "versions": versions(),
-        "env_steps": env_steps,
-        "updates": updates,
-        "agent": {k: v.detach().cpu().clone() for k, v in agent.state_dict().items()},
-        "optimizers": {k: o.state_dict() for k, o in agent.optimizers().items()},
-        "rng": rng_state(np_rng),
-    }
-
-
 def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base: Base,
                record: dict[str, Any]) -> None:
     """Write the latest stage's checkpoint (replacing the previous one), config.json and
@@ -249,13 +233,7 @@ def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base: Ba
     for old in run_checkpoints(out):
         if old != path:
             old.unlink()
-    atomic_write_json(out / CONFIG_FILE, {
-        "config": to_dict(config),
-        "tasks": list(config.env.tasks),
-        "seed": config.seed,
-        "versions": versions(),
-        "metaworld": metaworld_settings(config.env),
-        "device": "cpu",
+    atomic_write_json(out / CONFIG_FILE, run_record(config, list(config.env.tasks), "cpu") | {
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "extended_from": str(base.file),
     })
@@ -351,6 +329,7 @@ def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         env_steps, updates = env_steps + outcome.steps, updates + outcome.updates
         agent, config, tasks, success, probe = (outcome.agent, new_config, tasks + [task],
                                                 after, next_probe)
-        payload = checkpoint_payload(agent, config, env_steps, updates, np_rng)
+        payload = checkpoint_payload(agent, config, list(config.env.tasks), env_steps, updates,
+                                     np_rng)
         _write_run(out, payload, config, base, record)
     return record

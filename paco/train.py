@@ -198,16 +198,38 @@ def write_run_config(run_dir: Path, config: TrainConfig, tasks: list[str], devic
     path = run_dir / CONFIG_FILE
     now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     old = json.loads(path.read_text()) if path.exists() else {}
-    atomic_write_json(path, {
+    atomic_write_json(path, run_record(config, tasks, device) | {
+        "created": old.get("created", now),
+        "resumed": old.get("resumed", []) + ([now] if old else []),
+    })
+
+
+def run_record(config: TrainConfig, tasks: list[str], device: object) -> dict[str, Any]:
+    """What ``config.json`` says of any run: config, tasks, seed, versions, Meta-World settings."""
+    return {
         "config": to_dict(config),
-        "tasks": tasks,
+        "tasks": list(tasks),
         "seed": config.seed,
         "versions": versions(),
         "metaworld": metaworld_settings(config.env),
         "device": str(device),
-        "created": old.get("created", now),
-        "resumed": old.get("resumed", []) + ([now] if old else []),
-    })
+    }
+
+
+def checkpoint_payload(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], env_steps: int,
+                       updates: int, np_rng: np.random.Generator) -> dict[str, Any]:
+    """A checkpoint's contents, on CPU; ``paco train`` adds the buffer and env RNG to it."""
+    return {
+        "format": 1,
+        "tasks": list(tasks),
+        "config": to_dict(config),
+        "versions": versions(),
+        "env_steps": env_steps,
+        "updates": updates,
+        "agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
+        "optimizers": {k: _to_cpu(o.state_dict()) for k, o in agent.optimizers().items()},
+        "rng": rng_state(np_rng),
+    }
 
 
 def _newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
@@ -302,17 +324,7 @@ def train(
         return agent.act(x, deterministic=True)[:, 0].cpu().numpy()
 
     def checkpoint() -> None:
-        payload = {
-            "format": 1,
-            "tasks": tasks,
-            "config": to_dict(config),
-            "versions": versions(),
-            "env_steps": env_steps,
-            "updates": updates,
-            "agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
-            "optimizers": {k: _to_cpu(o.state_dict()) for k, o in agent.optimizers().items()},
-            "rng": rng_state(np_rng),
-        }
+        payload = checkpoint_payload(agent, config, tasks, env_steps, updates, np_rng)
         if config.save_buffer:
             payload["buffer"] = _to_cpu(buffer.state_dict())
         if vstep % config.env.episode_length == 0 and pre_reset_env_rng is not None:

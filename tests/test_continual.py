@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import paco
-from continual.extend import action_drift, checkpoint_payload
+from continual.extend import action_drift
 from continual.growth import comp_layers, freeze_old_groups, grow
 from continual.report import auc, forward_transfer, reference_curve
 from continual.scoring import Score, Scorer, best_index, reaches
@@ -22,6 +22,7 @@ from paco.checkpoint import checkpoint_name, read_checkpoint, run_checkpoints, s
 from paco.cli import main
 from paco.config import EnvConfig, apply_overrides, preset
 from paco.envs import ACTION_DIM, OBS_DIM
+from paco.train import checkpoint_payload
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -175,7 +176,8 @@ def _reach_skill_checkpoint(path: Path) -> Path:
             layer.bias[1] = -layer.bias[0]
         agent.composition.copy_(torch.eye(2))
     file = path / checkpoint_name(0)
-    save_checkpoint(file, checkpoint_payload(agent, config, 0, 0, np.random.default_rng(0)))
+    save_checkpoint(file, checkpoint_payload(agent, config, list(config.env.tasks), 0, 0,
+                                                np.random.default_rng(0)))
     return file
 
 
@@ -311,7 +313,8 @@ def test_bad_inputs_are_one_line_errors(smoke, tmp_path, capsys):
     mtsac = apply_overrides(preset("smoke"), {"agent.variant": "mtsac"})
     agent = MultiTaskSAC(mtsac.agent, 2, OBS_DIM, ACTION_DIM)
     save_checkpoint(tmp_path / "mtsac.ckpt",
-                    checkpoint_payload(agent, mtsac, 0, 0, np.random.default_rng(0)))
+                    checkpoint_payload(agent, mtsac, list(mtsac.env.tasks), 0, 0,
+                                       np.random.default_rng(0)))
     _one_line_error(capsys, ["extend", "--checkpoint", str(tmp_path / "mtsac.ckpt"), *other],
                     "mtsac")
 
