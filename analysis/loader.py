@@ -23,7 +23,9 @@ from paco.checkpoint import (
     METRICS_FILE,
     latest_run,
     resolve_checkpoint,
+    run_dir_of,
 )
+from paco.config import TrainConfig, from_dict
 from paco.envs import BENCHMARKS, short_name
 from paco.errors import PacoError
 from paco.policy import Policy, load
@@ -60,14 +62,13 @@ class Setting:
         return f"{len(self.tasks)}tasks-{digest}-{self.goals}"
 
 
-def setting_of(config: dict[str, Any], tasks: tuple[str, ...]) -> Setting:
+def setting_of(config: TrainConfig, tasks: tuple[str, ...]) -> Setting:
     """The run's setting; an explicit task list equal to MT10's or MT50's counts as that benchmark."""
-    env = config["env"]
-    benchmark = str(env["benchmark"]).upper()
-    if env.get("tasks"):
+    benchmark = config.env.benchmark.upper()
+    if config.env.tasks:
         named = [b.upper() for b, bt in BENCHMARKS.items() if set(bt) == set(tasks)]
         benchmark = named[0] if named else f"custom ({', '.join(map(short_name, tasks))})"
-    return Setting(benchmark, str(env["goals"]), tuple(sorted(tasks)))
+    return Setting(benchmark, config.env.goals, tuple(sorted(tasks)))
 
 
 @dataclass(frozen=True)
@@ -75,13 +76,13 @@ class Run:
     """One ``paco train`` run folder: its config and its evaluations (``metrics.csv``)."""
 
     path: Path
-    config: dict[str, Any]
+    config: TrainConfig
     tasks: tuple[str, ...]
     metrics: pd.DataFrame
 
     @property
     def variant(self) -> str:
-        return str(self.config["agent"]["variant"])
+        return self.config.agent.variant
 
     @property
     def method(self) -> str:
@@ -90,11 +91,11 @@ class Run:
     @property
     def num_groups(self) -> int | None:
         """K; None for ``mtsac``, whose one-hot composition has no parameter groups."""
-        return None if self.variant == "mtsac" else int(self.config["agent"]["num_groups"])
+        return None if self.variant == "mtsac" else self.config.agent.num_groups
 
     @property
     def seed(self) -> int:
-        return int(self.config["seed"])
+        return self.config.seed
 
     @property
     def setting(self) -> Setting:
@@ -110,10 +111,10 @@ def load_run(path: Path) -> Run:
     path = Path(path)
     try:
         saved = json.loads((path / CONFIG_FILE).read_text())
-        config, tasks = saved["config"], tuple(saved["tasks"])
+        config, tasks = from_dict(saved["config"]), tuple(saved["tasks"])
     except FileNotFoundError:
         raise PacoError(f"{path} is not a paco run folder (no {CONFIG_FILE})") from None
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, PacoError) as e:
         raise PacoError(f"{path / CONFIG_FILE} is not a paco run config ({e})") from None
     metrics_file = path / METRICS_FILE
     if not metrics_file.exists():
@@ -177,18 +178,19 @@ class Checkpoint:
     """A loaded checkpoint: its policy and the composition table W it learned."""
 
     policy: Policy
-    env_steps: int | None
-    """From the file name ``step_<env steps>.ckpt``; None for files named otherwise."""
 
     @property
     def path(self) -> Path:
         return self.policy.path
 
     @property
+    def env_steps(self) -> int | None:
+        return self.policy.env_steps
+
+    @property
     def run_dir(self) -> Path:
-        """The run folder the file sits in (``RUN/checkpoints/step_*.ckpt``)."""
-        parent = self.path.parent
-        return parent.parent if parent.name == "checkpoints" else parent
+        """The run folder the file sits in, or its own folder when it is in none."""
+        return run_dir_of(self.path) or self.path.parent
 
     @property
     def tasks(self) -> list[str]:
@@ -219,12 +221,7 @@ class Checkpoint:
 def load_checkpoints(paths: list[Path]) -> list[Checkpoint]:
     """Checkpoints from files or run folders; none given means the newest run's newest one."""
     files = [resolve_checkpoint(p) for p in paths] if paths else [resolve_checkpoint(latest_run())]
-    out = []
-    for file in unique_paths(files):
-        digits = file.stem.removeprefix("step_")
-        steps = int(digits) if file.stem.startswith("step_") and digits.isdigit() else None
-        out.append(Checkpoint(load(file), steps))
-    return out
+    return [Checkpoint(load(file)) for file in unique_paths(files)]
 
 
 @dataclass(frozen=True)
@@ -256,8 +253,8 @@ def find_extension(path: Path) -> Path:
         return path
     if not path.exists():
         raise PacoError(f"--continual {path}: no such file or folder")
-    base = path if path.is_dir() else path.parent
-    if base.name == "checkpoints":
+    base = path if path.is_dir() else run_dir_of(path) or path.parent
+    if base.name == "checkpoints":  # the folder itself was named
         base = base.parent
     for candidate in (base / EXTENSION_FILE, base.parent / EXTENSION_FILE):
         if candidate.exists():

@@ -17,7 +17,7 @@ import pandas as pd
 
 from analysis.loader import METHOD_NAMES, Run, Setting, group_runs, paper_results
 from analysis.style import format_steps
-from paco.config import flatten
+from paco.config import flatten, to_dict
 from paco.errors import PacoError
 
 STD_KIND = "sample standard deviation (ddof=1)"
@@ -51,7 +51,7 @@ def success_at(run: Run, step: int | None) -> tuple[float, int] | None:
     else:
         row = m.loc[(m["env_steps"] - step).abs().idxmin()]
         off = abs(int(row["env_steps"]) - step)
-        if run.final_env_steps < step or off > run.config.get("eval_every", 0) / 2:
+        if run.final_env_steps < step or off > run.config.eval_every / 2:
             return None
     return 100.0 * float(row["mean_success"]), int(row["env_steps"])
 
@@ -125,7 +125,7 @@ def summarise(runs: list[Run], at_steps: list[int]) -> pd.DataFrame:
 
 def _note_differences(setting: Setting, method: str, runs: list[Run]) -> None:
     """Say when runs averaged as seeds differ in more than their seed."""
-    configs = [flatten(r.config) for r in runs]
+    configs = [flatten(to_dict(r.config)) for r in runs]
     keys = sorted(k for k in configs[0] if k not in _IGNORED_KEYS
                   and any(c.get(k) != configs[0][k] for c in configs[1:]))
     if keys:

@@ -32,6 +32,7 @@ from paco.checkpoint import (
     atomic_write_json,
     checkpoint_name,
     run_checkpoints,
+    run_dir_of,
     save_checkpoint,
 )
 from paco.config import EVAL_SEED, TrainConfig, from_dict
@@ -82,14 +83,8 @@ def new_task_list(names: list[str], base: Base) -> list[str]:
     return tasks
 
 
-def base_run_dir(file: Path) -> Path | None:
-    """The run folder a checkpoint file belongs to, if it is in one."""
-    run = file.parent.parent
-    return run if file.parent.name == "checkpoints" and (run / CONFIG_FILE).exists() else None
-
-
 def default_out(base: Base, tasks: list[str], seed: int, root: Path) -> Path:
-    run = base_run_dir(base.file)
+    run = run_dir_of(base.file)
     name = run.name if run else base.file.stem
     what = short_name(tasks[0]) + (f"+{len(tasks) - 1}" if len(tasks) > 1 else "")
     return root / f"extend-{name}-{what}-s{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -99,7 +94,7 @@ def prepare_out(out: Path, base: Base) -> None:
     """Create the output folder; refuse a non-empty one, or one inside the old run."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise PacoError(f"--out {out} already exists and is not empty; pick a new folder")
-    run = base_run_dir(base.file)
+    run = run_dir_of(base.file)
     if run is not None:
         r, o = run.resolve(), out.resolve()
         if o == r or r in o.parents:

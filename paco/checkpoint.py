@@ -116,6 +116,14 @@ def resolve_checkpoint(path: str | Path) -> Path:
     return path
 
 
+def run_dir_of(file: Path) -> Path | None:
+    """The run folder a checkpoint file sits in (``RUN/checkpoints/*.ckpt`` beside
+    ``RUN/config.json``), or None for a file outside any run."""
+    file = Path(file)
+    run = file.parent.parent
+    return run if file.parent.name == "checkpoints" and (run / CONFIG_FILE).exists() else None
+
+
 def latest_run(root: Path = DEFAULT_ROOT) -> Path:
     """The run folder under ``root`` whose newest checkpoint was written last."""
     runs = [p.parent.parent for p in Path(root).glob(f"*/checkpoints/step_*{SUFFIX}")]

@@ -42,11 +42,14 @@ def load_checkpoint(path: str | Path) -> tuple[dict[str, Any], Path]:
 class Policy:
     """A trained multi-task policy: ``act(obs, task)`` for any of its ``tasks``."""
 
-    def __init__(self, agent: MultiTaskSAC, tasks: list[str], config: TrainConfig, path: Path):
+    def __init__(self, agent: MultiTaskSAC, tasks: list[str], config: TrainConfig, path: Path,
+                 env_steps: int | None = None):
         self.agent = agent.eval()
         self.tasks = list(tasks)
         self.config = config
         self.path = path
+        self.env_steps = env_steps
+        """The env steps (all tasks together) the checkpoint was trained for."""
 
     @property
     def num_groups(self) -> int:
@@ -90,4 +93,4 @@ def load(path: str | Path) -> Policy:
     """Load a checkpoint file, or a run folder's newest checkpoint, as a `Policy`."""
     ckpt, file = load_checkpoint(path)
     agent = agent_from_checkpoint(ckpt, file)
-    return Policy(agent, ckpt["tasks"], from_dict(ckpt["config"]), file)
+    return Policy(agent, ckpt["tasks"], from_dict(ckpt["config"]), file, ckpt.get("env_steps"))

@@ -111,11 +111,24 @@ def test_all_writes_every_view_as_valid_files(three_task_run, capsys):
 
 
 def test_default_checkpoint_is_the_newest_run(three_task_run, tmp_path, monkeypatch, capsys):
-    shutil.copytree(three_task_run / "checkpoints", tmp_path / "checkpoints" / "r1" / "checkpoints")
+    shutil.copytree(three_task_run, tmp_path / "checkpoints" / "r1",
+                    ignore=shutil.ignore_patterns("analysis"))
     monkeypatch.chdir(tmp_path)
     rc, printed, _ = analyze(capsys, "--heatmap")
     assert rc == 0
     assert printed == [f"checkpoints/r1/analysis/heatmap_step_000000000150.{s}" for s in ("png", "pdf")]
+
+
+def test_checkpoint_label_and_run_folder_survive_a_rename(three_task_run, tmp_path):
+    from analysis.loader import load_checkpoints
+
+    inside = load_checkpoints([three_task_run])[0]
+    assert inside.run_dir == three_task_run and inside.env_steps == 150
+    moved = tmp_path / "best.ckpt"
+    shutil.copy(inside.path, moved)
+    outside = load_checkpoints([moved])[0]
+    assert outside.env_steps == 150 and outside.run_dir == tmp_path
+    assert outside.label == f"{tmp_path.name}\nat 150 env steps"
 
 
 def test_pca_needs_three_tasks(two_task_run, capsys):

@@ -112,6 +112,7 @@ def test_every_variant_trains(tmp_path, variant):
     result = train(cfg, tmp_path / variant, progress=False)
     assert result.env_steps == 200
     policy = paco.load(tmp_path / variant)
+    assert policy.env_steps == 200  # read from the payload, not the file name
     assert policy.act(np.zeros((3, 39)), "reach-v3").shape == (3, 4)
     if variant == "mtsac":
         assert torch.equal(policy.composition, torch.eye(2))
