@@ -491,6 +491,7 @@ class _StatsAccumulator:
             "actor_loss": float(actor.mean()),
             "alpha_mean": float(alpha.mean()),
         }
+        row |= {f"critic_loss_{t}": float(c) for t, c in zip(tasks, critic, strict=True)}
         row |= {f"alpha_{t}": float(a) for t, a in zip(tasks, alpha, strict=True)}
         row |= {f"extreme_{t}": int(e) for t, e in zip(tasks, extreme, strict=True)}
         row |= {"extreme_total": int(total_extreme.sum()), "steps_per_s": round(steps_per_s, 2)}

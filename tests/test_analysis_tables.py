@@ -156,11 +156,43 @@ def markdown_cells(path: Path) -> dict[str, dict[str, str]]:
     return {row[0]: dict(zip(header, row, strict=True)) for row in body}
 
 
+def test_data_files_hold_the_papers_headline_numbers():
+    df = pd.read_csv(DATA_DIR / "reference_results.csv")
+
+    def row(table: int, benchmark: str, goals: str, method: str, steps: float | None) -> list:
+        r = df[(df["table"] == table) & (df["benchmark"] == benchmark)
+               & (df["goal_setting"] == goals) & (df["method"] == method)]
+        r = r[r["total_env_steps"].isna()] if steps is None else r[r["total_env_steps"] == steps]
+        return r[["success_mean", "success_std"]].values.tolist()
+
+    assert row(4, "MT10", "fixed", "PaCo", None) == [[93.3, 5.8]]  # Table 4
+    assert row(4, "MT10", "fixed", "Multi-Task SAC", None) == [[84.5, 12.4]]
+    assert row(6, "MT10", "random", "PaCo", 20_000_000) == [[85.4, 4.5]]  # Table 6
+    assert row(5, "MT50", "random", "PaCo (K=20)", 100_000_000) == [[57.3, 1.3]]  # Table 5
+
+
+@pytest.mark.skipif(not SHARED_PAPER.exists(), reason=f"no paper folder at {SHARED_PAPER}")
 def test_data_files_are_the_papers():
     for name in ("reference_results.csv", "compositional_vectors_mt10_fixed.csv",
                  "hyperparameters.csv"):
-        if SHARED_PAPER.exists():
-            assert (DATA_DIR / name).read_bytes() == (SHARED_PAPER / name).read_bytes()
+        assert (DATA_DIR / name).read_bytes() == (SHARED_PAPER / name).read_bytes()
+
+
+def test_mean_curve_interpolates_seeds_onto_shared_steps(tmp_path):
+    from analysis.curves import mean_curve
+    from analysis.loader import load_run
+
+    a = load_run(write_run(tmp_path / "a", "paco", 0, {100: 0.1, 200: 0.5, 300: 0.9, 400: 1.0}))
+    b = load_run(write_run(tmp_path / "b", "paco", 1, {150: 0.2, 300: 0.6}))
+    steps, mean, std = mean_curve([a, b])
+    np.testing.assert_array_equal(steps, [100, 150, 200, 300])  # up to the shorter run's end
+    a_at = np.array([10.0, 30.0, 50.0, 90.0])  # run a, linear between its evaluations
+    b_at = np.array([20.0, 20.0, 20.0 + 40.0 / 3.0, 60.0])  # held at its first value before it
+    np.testing.assert_allclose(mean, (a_at + b_at) / 2)
+    np.testing.assert_allclose(std, np.abs(a_at - b_at) / np.sqrt(2))  # ddof = 1
+    _, one_mean, one_std = mean_curve([b])
+    np.testing.assert_allclose(one_mean, [20.0, 60.0])
+    assert np.isnan(one_std).all()
 
 
 def test_paper_writes_every_file_with_the_csv_numbers(tmp_path, monkeypatch, capsys):

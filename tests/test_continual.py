@@ -254,7 +254,7 @@ def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path)
     ref = tmp_path / "scratch"
     ref.mkdir()
     (ref / "config.json").write_text(json.dumps({"tasks": ["reach-wall-v3"]}))
-    (ref / "metrics.csv").write_text("env_steps,success_reach-wall-v3\n60,0.0\n120,0.0\n")
+    (ref / "metrics.csv").write_text("env_steps,success_reach-wall-v3\n60,0.5\n120,0.5\n")
     out = tmp_path / "seq"
     record = _extend(smoke, out, "--new-task", "reach-wall-v3", "--new-task", "button-press-v3",
                      "--search-steps", "60", "--eval-every", "60", "--grow-steps", "60",
@@ -270,8 +270,17 @@ def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path)
     assert [s["k_after"] for s in record["stages"]] == [3, 4]
     assert list(record["stages"][1]["old_tasks"]["success_before"]) == tasks[:3]
     assert all(s["old_tasks"]["max_abs_action_diff"] == 0.0 for s in record["stages"])
-    assert set(record["forward_transfer"]["per_task"]) == set(tasks[2:])
-    assert record["stages"][0]["forward_transfer"] is not None
+    transfer = record["forward_transfer"]
+    assert transfer["per_task"] == {"reach-wall-v3": record["stages"][0]["forward_transfer"],
+                                    "button-press-v3": None}  # no reference for the second
+    first = record["stages"][0]
+    points = first["search"]["curve"] + (first["growth"]["curve"] if first["growth"] else [])
+    # over the search + growth budget of 120 steps the reference's AUC is
+    # (60 · 0.25 + 60 · 0.5) / 120 = 0.375 (it starts from 0 at step 0)
+    own = auc([(p["steps"], p["success"]) for p in points], 120)
+    expected = (own - 0.375) / (1 - 0.375)
+    assert first["forward_transfer"] == pytest.approx(expected)
+    assert transfer["mean"] == pytest.approx(expected)
     assert paco.load(out).tasks == tasks
     assert len(run_checkpoints(out)) == 1
 

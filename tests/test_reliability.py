@@ -152,7 +152,10 @@ def test_injected_explosion_is_masked_and_reset_under_paco(tmp_path):
     log = (run / "events.log").read_text()
     assert "push-v3" in log and "reach-v3" not in log and "w reset" in log
     assert all(torch.isfinite(p).all() for p in result.agent.parameters())
-    assert all(float(r["critic_loss"]) < 1e3 for r in rows[:1])
+    # the healthy task trains on as before the fault; the faulty one shows its exploded loss
+    assert all(float(r["critic_loss_reach-v3"]) < 1e3 for r in rows)
+    assert float(rows[0]["critic_loss_push-v3"]) < 1e3
+    assert all(float(r["critic_loss_push-v3"]) > 1e25 for r in rows[1:])
 
 
 def test_injected_explosion_stops_vanilla_with_a_clear_message(tmp_path):
