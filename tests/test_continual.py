@@ -284,6 +284,11 @@ def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path)
     assert paco.load(out).tasks == tasks
     assert len(run_checkpoints(out)) == 1
 
+    # paco analyze reads the report as paco extend wrote it
+    assert main(["analyze", "--continual", str(out)]) == 0
+    table = np.genfromtxt(out / "analysis" / "forgetting.csv", delimiter=",", skip_header=1)[:, 1:]
+    np.testing.assert_allclose(table, 100 * np.array(rows, dtype=float), atol=0.05)
+
 
 def _one_line_error(capsys, argv: list[str], *expected: str) -> None:
     assert main(argv) == 2
