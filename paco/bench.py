@@ -127,13 +127,14 @@ def interleaved(
     warmup: int,
     block_seconds: float,
     sync: Callable[[], None],
+    block: int | None = None,
 ) -> tuple[dict[str, list[float]], dict[str, list[float]], dict[str, int]]:
     """Wall and CPU seconds per iteration of each side, one value per round; block sizes.
 
     After ``warmup`` untimed calls of each side, one call per side sizes its block to about
-    ``block_seconds``; then rounds alternate the order of the sides. CPU time is this
-    process's (all its threads), so on a shared machine it leaves out time spent waiting
-    for a core.
+    ``block_seconds`` (or every block is ``block`` calls); then rounds alternate the order of
+    the sides. CPU time is this process's (all its threads), so on a shared machine it
+    leaves out time spent waiting for a core.
     """
     for fn in sides.values():
         for _ in range(warmup):
@@ -145,7 +146,7 @@ def interleaved(
         fn()
         sync()
         took = time.perf_counter() - start
-        blocks[name] = max(1, min(10_000, round(block_seconds / max(took, 1e-9))))
+        blocks[name] = block or max(1, min(10_000, round(block_seconds / max(took, 1e-9))))
     wall: dict[str, list[float]] = {name: [] for name in sides}
     cpu: dict[str, list[float]] = {name: [] for name in sides}
     names = list(sides)
@@ -172,11 +173,12 @@ def _timed(
     device: torch.device,
     sides: dict[str, Callable[[], object]],
     ratios: dict[str, tuple[str, str]],
+    block: int | None = None,
     **fields: Any,
 ) -> dict[str, Any]:
     """Time the sides interleaved; medians, and each ratio (numerator side, denominator side)."""
     wall, cpu, blocks = interleaved(sides, args.repeats, args.warmup, BLOCK_SECONDS[args.size],
-                                    _sync_for(device))
+                                    _sync_for(device), block)
     out: dict[str, Any] = {
         "median_ms": {k: statistics.median(v) * 1e3 for k, v in wall.items()},
         "median_cpu_ms": {k: statistics.median(v) * 1e3 for k, v in cpu.items()},
@@ -392,9 +394,11 @@ def _bench_collect(args: argparse.Namespace, device: torch.device) -> dict[str, 
     shape = {"tasks": _num_tasks(cfg), "vector_strategy": cfg.env.vector_strategy}
     try:
         with one_blas_thread():
+            # A block of one episode per side: a step's cost depends on where in the
+            # episode it falls, and every block then covers each point once.
             out = _timed(args, device, sides,
                          {"ratio": ("raw", "trainer"), "ratio_mtsac": ("raw", "trainer_mtsac")},
-                         shape=shape)
+                         block=cfg.env.episode_length, shape=shape)
     finally:
         envs.close()
         raw.close()
