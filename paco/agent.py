@@ -312,7 +312,7 @@ class NumpyActor:
     The trainer acts on T samples per env step. In torch that forward is mostly per-op
     dispatch, and the dispatch also evicts MuJoCo's working set from the core's caches: on
     the quick preset a torch act took 0.14 ms and made the env step after it 0.3 ms slower;
-    this takes 0.03 ms and adds 0.05 ms (``paco bench --case collect``). It computes what
+    this takes 0.04 ms and the step barely slows (``paco bench --case collect``). It computes what
     `CompositionalMLP` (one-sample path) or `OneHotMLP` and `Actor` compute. The views share
     memory with the parameters, so in-place optimiser steps show at once; they are rebuilt
     when a parameter tensor is replaced (``paco extend`` growing Φ).
@@ -326,7 +326,8 @@ class NumpyActor:
     def views(self) -> list[np.ndarray]:
         """W (or the one-hot table), then the actor network's parameters in module order."""
         net = self.agent.actor.net
-        layers = net.layers if isinstance(net, CompositionalMLP) else net.net[::2]
+        layers = net.layers if isinstance(net, CompositionalMLP) else [
+            m for m in net.net if isinstance(m, nn.Linear)]
         tensors = [self.agent.composition]
         for layer in layers:
             tensors += (layer.weight, layer.bias)
