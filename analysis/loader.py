@@ -189,8 +189,10 @@ class Checkpoint:
 
     @property
     def run_dir(self) -> Path:
-        """The run folder the file sits in, or its own folder when it is in none."""
-        return run_dir_of(self.path) or self.path.parent
+        """The run folder the file sits in (``RUN/checkpoints/*.ckpt``, even if RUN has lost
+        its config.json), or the file's own folder."""
+        parent = self.path.parent
+        return run_dir_of(self.path) or (parent.parent if parent.name == "checkpoints" else parent)
 
     @property
     def tasks(self) -> list[str]:
@@ -253,8 +255,8 @@ def find_extension(path: Path) -> Path:
         return path
     if not path.exists():
         raise PacoError(f"--continual {path}: no such file or folder")
-    base = path if path.is_dir() else run_dir_of(path) or path.parent
-    if base.name == "checkpoints":  # the folder itself was named
+    base = path if path.is_dir() else path.parent
+    if base.name == "checkpoints":
         base = base.parent
     for candidate in (base / EXTENSION_FILE, base.parent / EXTENSION_FILE):
         if candidate.exists():

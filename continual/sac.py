@@ -49,7 +49,8 @@ class TaskLearner:
         self.envs = make_vector_env([task], env, env_seed)
         self.buffer = TaskReplayBuffer(1, capacity, OBS_DIM, ACTION_DIM)
         self.obs, _ = self.envs.reset(seed=[reset_seed])
-        self.rng = np.random.default_rng(reset_seed)
+        # a child stream: the env's own reset(seed=reset_seed) draws from the parent one
+        self.rng = np.random.default_rng(np.random.SeedSequence(reset_seed).spawn(1)[0])
         self.batch = batch
         self.warmup = max(1, warmup)
         self.updates = 0

@@ -16,12 +16,13 @@ import contextlib
 import copy
 import math
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 from torch import Tensor, nn
 
 from paco.config import AgentConfig
@@ -101,10 +102,14 @@ def _one_thread() -> Iterator[None]:
 
 
 def one_blas_thread() -> contextlib.AbstractContextManager[Any]:
-    """NumPy's BLAS on one thread inside the block: the env loops around `NumpyActor` hold it,
-    so that its small matmuls do not spin a second thread against torch's (at paper size
-    NumPy's OpenBLAS otherwise doubles the CPU time of acting for no gain in wall time)."""
-    return threadpool_limits(limits=1, user_api="blas")
+    """The BLAS bundled with NumPy's wheel on one thread inside the block (torch's threads are
+    left alone). The env loops around `NumpyActor` hold it: at paper size NumPy's OpenBLAS
+    otherwise runs acting on a second, spinning thread that doubles its CPU time for no gain
+    in wall time. A NumPy linked to a shared system BLAS is left as it is."""
+    controller = ThreadpoolController()
+    bundled = [lib.filepath for lib in controller.lib_controllers
+               if "numpy" in Path(lib.filepath).parent.name]
+    return controller.select(filepath=bundled).limit(limits=1)
 
 
 @contextlib.contextmanager
@@ -191,13 +196,22 @@ class MultiTaskSAC(nn.Module):
     def explore(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Exploration actions ``(T, A)`` for one observation per task ``(T, obs_dim)``.
 
-        The draw of `act`, made in NumPy on CPU (see `NumpyActor`) with its noise from
-        ``rng``; on a GPU it is `act` itself, with torch's noise.
+        The draw of `act` with its noise from ``rng`` (which checkpoints save), on any device.
+        On CPU the forward runs in NumPy (see `NumpyActor`).
         """
-        if self.log_alpha.device.type != "cpu":
-            x = torch.as_tensor(obs, dtype=torch.float32, device=self.log_alpha.device)[:, None]
-            return self.act(x)[:, 0].cpu().numpy()
-        return self.numpy_actor.sample(np.asarray(obs, dtype=np.float32), rng)
+        obs = np.asarray(obs, dtype=np.float32)
+        if self.log_alpha.device.type == "cpu":
+            return self.numpy_actor.sample(obs, rng)
+        return self._explore_in_torch(obs, rng)
+
+    @torch.inference_mode()
+    def _explore_in_torch(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """`explore` through torch on the agent's device (the GPU path; tested on CPU)."""
+        device = self.log_alpha.device
+        noise = rng.standard_normal((obs.shape[0], self.actor.action_dim), dtype=np.float32)
+        mean, log_std = self.actor(torch.from_numpy(obs).to(device)[:, None], self.composition)
+        u = mean[:, 0] + log_std[:, 0].exp() * torch.from_numpy(noise).to(device)
+        return torch.tanh(u).cpu().numpy()
 
     def _threads_for(self, obs: Tensor) -> contextlib.AbstractContextManager[None]:
         """One CPU thread for work up to `SMALL_WORK` per layer, else torch's setting."""
@@ -315,12 +329,12 @@ class NumpyActor:
     this takes 0.04 ms and the step barely slows (``paco bench --case collect``). It computes what
     `CompositionalMLP` (one-sample path) or `OneHotMLP` and `Actor` compute. The views share
     memory with the parameters, so in-place optimiser steps show at once; they are rebuilt
-    when a parameter tensor is replaced (``paco extend`` growing Φ).
+    when a parameter tensor is replaced (as growing Φ does) or moved.
     """
 
     def __init__(self, agent: MultiTaskSAC) -> None:
         self.agent = agent
-        self._key: list[int] = []
+        self._key: list[tuple[int, torch.Size]] = []
         self._views: list[np.ndarray] = []
 
     def views(self) -> list[np.ndarray]:
@@ -331,7 +345,7 @@ class NumpyActor:
         tensors = [self.agent.composition]
         for layer in layers:
             tensors += (layer.weight, layer.bias)
-        key = [t.data_ptr() for t in tensors]  # the views keep old storage alive: no reuse
+        key = [(t.data_ptr(), t.shape) for t in tensors]
         if key != self._key:
             self._views = [t.detach().numpy() for t in tensors]
             self._key = key

@@ -140,13 +140,14 @@ def interleaved(
         for _ in range(warmup):
             fn()
     sync()
-    blocks = {}
-    for name, fn in sides.items():
-        start = time.perf_counter()
-        fn()
-        sync()
-        took = time.perf_counter() - start
-        blocks[name] = block or max(1, min(10_000, round(block_seconds / max(took, 1e-9))))
+    blocks = dict.fromkeys(sides, block or 1)
+    if block is None:
+        for name, fn in sides.items():
+            start = time.perf_counter()
+            fn()
+            sync()
+            took = time.perf_counter() - start
+            blocks[name] = max(1, min(10_000, round(block_seconds / max(took, 1e-9))))
     wall: dict[str, list[float]] = {name: [] for name in sides}
     cpu: dict[str, list[float]] = {name: [] for name in sides}
     names = list(sides)

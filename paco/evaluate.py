@@ -24,14 +24,16 @@ class Rollouts:
     success: np.ndarray
     mean_return: np.ndarray
     env_steps: int
+    """Every step taken, including those of envs waiting for the others to finish."""
 
 
 def rollouts(policy: PolicyFn, envs: gym.vector.VectorEnv, episodes: int,
              seeds: list[int]) -> Rollouts:
     """``episodes`` episodes in every sub-env, the first reset with ``seeds`` (one per env).
 
-    Envs that finish an episode early keep stepping (their steps are not counted) until every
-    env has finished it, so all envs run the same number of episodes.
+    Envs that finish an episode early keep stepping until every env has finished it, so all
+    envs run the same number of episodes; the rewards and successes of those extra steps
+    are not counted.
     """
     n = envs.num_envs
     successes, returns, steps = np.zeros(n), np.zeros(n), 0

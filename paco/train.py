@@ -166,7 +166,9 @@ class MetricsLog:
             atomic_write_bytes(self.path, b"")
             return
         buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=list(self.rows[0].keys()), lineterminator="\n")
+        # every row's columns: rows read back from an older run may lack newer columns
+        columns = list(dict.fromkeys(k for row in self.rows for k in row))
+        writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
         writer.writeheader()
         writer.writerows(self.rows)
         atomic_write_bytes(self.path, buf.getvalue().encode())

@@ -182,12 +182,17 @@ def _torch_draw(agent: MultiTaskSAC, obs: np.ndarray, noise: np.ndarray) -> np.n
         return torch.tanh(mean[:, 0] + log_std[:, 0].exp() * torch.from_numpy(noise)).numpy()
 
 
-def _explore_matches_torch(agent: MultiTaskSAC, seed: int) -> None:
+def _explore_matches_torch(agent: MultiTaskSAC, seed: int) -> np.ndarray:
     obs = np.random.default_rng(seed).normal(size=(T, 39)).astype(np.float32)
     noise = np.random.default_rng(seed).standard_normal((T, 4), dtype=np.float32)
     actions = agent.explore(obs, np.random.default_rng(seed))
     assert actions.shape == (T, 4) and actions.dtype == np.float32
-    np.testing.assert_allclose(actions, _torch_draw(agent, obs, noise), rtol=1e-5, atol=1e-6)
+    expected = _torch_draw(agent, obs, noise)
+    np.testing.assert_allclose(actions, expected, rtol=1e-5, atol=1e-6)
+    # the GPU path (torch on the agent's device) draws the same noise from the generator
+    on_device = agent._explore_in_torch(obs, np.random.default_rng(seed))
+    np.testing.assert_allclose(on_device, expected, rtol=1e-6, atol=1e-7)
+    return actions
 
 
 @pytest.mark.parametrize("variant", ["paco", "mtsac"])
@@ -196,9 +201,9 @@ def test_numpy_explore_draws_what_the_torch_actor_draws(variant):
     with torch.no_grad():  # distinct groups and a spread of log-stds, as after training
         for p in agent.actor.parameters():
             p.normal_(0.0, 0.3)
-    _explore_matches_torch(agent, seed=0)
+    before = _explore_matches_torch(agent, seed=0)
     agent.update(make_batch())  # in-place optimiser steps show through the views
-    _explore_matches_torch(agent, seed=1)
+    assert not np.allclose(_explore_matches_torch(agent, seed=0), before, atol=1e-6)
 
 
 def test_numpy_explore_follows_replaced_parameters():

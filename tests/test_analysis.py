@@ -111,8 +111,8 @@ def test_all_writes_every_view_as_valid_files(three_task_run, capsys):
 
 
 def test_default_checkpoint_is_the_newest_run(three_task_run, tmp_path, monkeypatch, capsys):
-    shutil.copytree(three_task_run, tmp_path / "checkpoints" / "r1",
-                    ignore=shutil.ignore_patterns("analysis"))
+    # only the checkpoints, as when a run is copied without its config.json
+    shutil.copytree(three_task_run / "checkpoints", tmp_path / "checkpoints" / "r1" / "checkpoints")
     monkeypatch.chdir(tmp_path)
     rc, printed, _ = analyze(capsys, "--heatmap")
     assert rc == 0

@@ -8,6 +8,7 @@ import sys
 import time
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -98,9 +99,15 @@ def test_finished_run_can_be_trained_further(tmp_path, smoke_run):
     train(cfg, run, progress=False)
     from dataclasses import replace
 
+    # as an older paco wrote it: without the per-task critic-loss columns
+    old = pd.read_csv(run / "metrics.csv")
+    old.drop(columns=[c for c in old if c.startswith("critic_loss_")]).to_csv(
+        run / "metrics.csv", index=False)
     result = train(replace(cfg, total_steps=600), run, resume=True, progress=False)
     assert result.env_steps == 600
-    assert [int(r["env_steps"]) for r in read_metrics(run)] == [200, 400, 600]
+    rows = read_metrics(run)
+    assert [int(r["env_steps"]) for r in rows] == [200, 400, 600]
+    assert rows[0]["critic_loss_reach-v3"] == "" and float(rows[2]["critic_loss_reach-v3"]) > 0
 
 
 @pytest.mark.parametrize("variant", ["maskout", "vanilla", "mtsac"])
@@ -112,7 +119,7 @@ def test_every_variant_trains(tmp_path, variant):
     result = train(cfg, tmp_path / variant, progress=False)
     assert result.env_steps == 200
     policy = paco.load(tmp_path / variant)
-    assert policy.env_steps == 200  # read from the payload, not the file name
+    assert policy.env_steps == 200
     assert policy.act(np.zeros((3, 39)), "reach-v3").shape == (3, 4)
     if variant == "mtsac":
         assert torch.equal(policy.composition, torch.eye(2))
