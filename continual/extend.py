@@ -112,16 +112,15 @@ def success_table(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str],
     observations the policies visited, (T, steps, 39): the probe for the next stage's
     forgetting check."""
     envs = make_vector_env(tasks, config.env, config.seed)
-    seen: list[torch.Tensor] = []
+    seen: list[np.ndarray] = []
 
     def policy(obs: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(obs, dtype=torch.float32)[:, None]
-        seen.append(x)
-        return agent.act(x, deterministic=True)[:, 0].numpy()
+        seen.append(np.array(obs, dtype=np.float32))  # a copy: envs may reuse the array
+        return agent.eval_actions(obs)
 
     success = evaluate(policy, envs, episodes, EVAL_SEED)
     envs.close()
-    return success, torch.cat(seen, dim=1)
+    return success, torch.from_numpy(np.stack(seen, axis=1))
 
 
 @torch.inference_mode()

@@ -193,6 +193,12 @@ class MultiTaskSAC(nn.Module):
                 return torch.tanh(mean)
             return torch.tanh(mean + log_std.exp() * torch.randn_like(mean))
 
+    def eval_actions(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic actions ``(T, A)`` for one observation per task ``(T, obs_dim)``:
+        what every evaluation acts with (`act`, in torch, on the agent's device)."""
+        x = torch.as_tensor(obs, dtype=torch.float32, device=self.log_alpha.device)[:, None]
+        return self.act(x, deterministic=True)[:, 0].cpu().numpy()
+
     def explore(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Exploration actions ``(T, A)`` for one observation per task ``(T, obs_dim)``.
 

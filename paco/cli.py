@@ -226,8 +226,6 @@ def _run_name(preset: str, cfg) -> str:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
 
     from paco.checkpoint import latest_run
     from paco.envs import make_vector_env
@@ -241,13 +239,7 @@ def run_eval(args: argparse.Namespace) -> int:
     cfg = policy.config
     episodes = args.episodes or cfg.eval_episodes
     envs = make_vector_env(policy.tasks, cfg.env, cfg.seed)
-    agent = policy.agent
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(obs, dtype=torch.float32)[:, None]
-        return agent.act(x, deterministic=True)[:, 0].numpy()
-
-    success = evaluate(act, envs, episodes, args.seed)
+    success = evaluate(policy.agent.eval_actions, envs, episodes, args.seed)
     envs.close()
     if args.json:
         print(json.dumps({

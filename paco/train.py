@@ -321,10 +321,6 @@ def train(
     start, timer_steps = time.time(), env_steps
     result = RunResult(run_dir, tasks, np.full(num_tasks, np.nan), env_steps, 0.0)
 
-    def policy(o: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(o, dtype=torch.float32, device=device)[:, None]
-        return agent.act(x, deterministic=True)[:, 0].cpu().numpy()
-
     def checkpoint() -> None:
         payload = checkpoint_payload(agent, config, tasks, env_steps, updates, np_rng)
         if config.save_buffer:
@@ -373,7 +369,7 @@ def train(
             if env_steps // config.eval_every > (env_steps - num_tasks) // config.eval_every \
                     or vstep == total_vsteps:
                 clock.mark("other")
-                success = evaluate(policy, eval_envs, config.eval_episodes,
+                success = evaluate(agent.eval_actions, eval_envs, config.eval_episodes,
                                    EVAL_SEED_OFFSET + config.seed * 7919 + vstep)
                 elapsed = time.time() - start
                 row = stats.row(env_steps, updates, tasks, success, agent,

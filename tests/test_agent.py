@@ -218,3 +218,10 @@ def test_numpy_explore_follows_replaced_parameters():
         other.bias = torch.nn.Parameter(torch.cat([other.bias, torch.zeros_like(other.bias[:1])]))
     agent.composition = torch.nn.Parameter(torch.cat([agent.composition, torch.ones(T, 1)], 1))
     _explore_matches_torch(agent, seed=2)
+
+
+def test_eval_actions_are_the_deterministic_act_for_numpy_observations():
+    agent = make_agent()
+    obs = np.random.default_rng(0).normal(size=(T, 39))  # float64, as the envs give them
+    expected = agent.act(torch.tensor(obs, dtype=torch.float32)[:, None], deterministic=True)
+    np.testing.assert_array_equal(agent.eval_actions(obs), expected[:, 0].numpy())
