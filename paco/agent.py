@@ -182,16 +182,18 @@ class MultiTaskSAC(nn.Module):
         return {k: v for k, v in named.items() if v is not None}
 
     @torch.inference_mode()
-    def act(self, obs: Tensor, deterministic: bool = False) -> Tensor:
+    def act(self, obs: Tensor, deterministic: bool = False, noise: Tensor | None = None) -> Tensor:
         """Actions ``(T, B, A)`` for observations ``(T, B, obs_dim)``, one row per task.
 
-        The same draw as ``actor.sample`` (or ``actor.deterministic``), without its log-prob.
+        The same draw as ``actor.sample`` (or ``actor.deterministic``), without its log-prob;
+        ``noise`` (the standard normal draw, shaped like the actions) defaults to torch's.
         """
         with self._threads_for(obs):
             mean, log_std = self.actor(obs, self.composition)
             if deterministic:
                 return torch.tanh(mean)
-            return torch.tanh(mean + log_std.exp() * torch.randn_like(mean))
+            eps = torch.randn_like(mean) if noise is None else noise
+            return torch.tanh(mean + log_std.exp() * eps)
 
     def eval_actions(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions ``(T, A)`` for one observation per task ``(T, obs_dim)``:
@@ -210,14 +212,12 @@ class MultiTaskSAC(nn.Module):
             return self.numpy_actor.sample(obs, rng)
         return self._explore_in_torch(obs, rng)
 
-    @torch.inference_mode()
     def _explore_in_torch(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """`explore` through torch on the agent's device (the GPU path; tested on CPU)."""
+        """`explore` through `act` on the agent's device (the GPU path; tested on CPU)."""
         device = self.log_alpha.device
-        noise = rng.standard_normal((obs.shape[0], self.actor.action_dim), dtype=np.float32)
-        mean, log_std = self.actor(torch.from_numpy(obs).to(device)[:, None], self.composition)
-        u = mean[:, 0] + log_std[:, 0].exp() * torch.from_numpy(noise).to(device)
-        return torch.tanh(u).cpu().numpy()
+        noise = rng.standard_normal((obs.shape[0], 1, self.actor.action_dim), dtype=np.float32)
+        x = torch.from_numpy(obs).to(device)[:, None]
+        return self.act(x, noise=torch.from_numpy(noise).to(device))[:, 0].cpu().numpy()
 
     def _threads_for(self, obs: Tensor) -> contextlib.AbstractContextManager[None]:
         """One CPU thread for work up to `SMALL_WORK` per layer, else torch's setting."""
