@@ -246,8 +246,6 @@ class _Planner:
                 for view in sorted(wanted & {"tables", "curves"}):
                     self.skip(view, f"{e} (or pass --runs DIR)")
                 return []
-            if not runs:
-                return []
         settings = group_runs(runs)
         if len(settings) > 1:
             print(f"note: the runs cover {len(settings)} settings ("
