@@ -123,3 +123,26 @@ def test_every_variant_trains(tmp_path, variant):
     assert policy.act(np.zeros((3, 39)), "reach-v3").shape == (3, 4)
     if variant == "mtsac":
         assert torch.equal(policy.composition, torch.eye(2))
+
+
+def test_rng_state_round_trips_every_stream():
+    """A resume continues torch's, NumPy's and Python's streams (and CUDA's on a GPU)."""
+    import random
+
+    from paco.train import _restore_rng, rng_state
+
+    np_rng = np.random.default_rng(3)
+    if torch.cuda.is_available():
+        torch.zeros(1, device="cuda")  # initialise CUDA so that its stream is saved
+    state = rng_state(np_rng)
+    assert ("cuda" in state) == torch.cuda.is_available()
+
+    def draws() -> list[float]:
+        out = [torch.rand(1).item(), float(np_rng.random()), random.random()]
+        if torch.cuda.is_available():
+            out.append(torch.rand(1, device="cuda").item())
+        return out
+
+    first = draws()
+    _restore_rng(state, np_rng)
+    assert draws() == first
