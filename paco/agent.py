@@ -142,7 +142,11 @@ class MultiTaskSAC(nn.Module):
         if cfg.variant == "mtsac":
             self.register_buffer("composition", torch.eye(num_tasks))
         else:
-            self.composition = nn.Parameter(torch.randn(num_tasks, cfg.num_groups))
+            # Each row sums to 1: with the groups initialised identically (A.2.1), every
+            # task then starts from the same θ = V, while the rows still differ so that the
+            # groups receive different gradients and can specialise.
+            noise = torch.randn(num_tasks, cfg.num_groups)
+            self.composition = nn.Parameter(noise - noise.mean(1, keepdim=True) + 1 / cfg.num_groups)
         self.log_alpha = nn.Parameter(torch.full((num_tasks,), math.log(cfg.init_alpha)))
         self.register_buffer("extreme_counts", torch.zeros(num_tasks, dtype=torch.long))
         self.make_optimizers()
@@ -286,11 +290,19 @@ class MultiTaskSAC(nn.Module):
             self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
         (actor_loss + alpha_loss).backward()
+        # A masked task's gradient is zero, but Adam's momentum would still move its own
+        # parameters (its w and α); they are put back, so it really sits the update out.
+        own = [p for p in (self.composition, self.log_alpha)
+               if isinstance(p, nn.Parameter) and self.masks_extremes]
+        before = [p.detach().clone() for p in own]
         if self.actor_opt is not None:
             self.actor_opt.step()
         self.alpha_opt.step()
         if self.composition_opt is not None:
             self.composition_opt.step()
+        with torch.no_grad():
+            for p, old in zip(own, before, strict=True):
+                p.copy_(torch.where(extreme.view(-1, *[1] * (p.dim() - 1)), old, p))
 
         with torch.no_grad():
             src = [p for p in self.critic.parameters()]
@@ -310,9 +322,12 @@ class MultiTaskSAC(nn.Module):
     def reset_extreme_tasks(self, extreme: Tensor) -> None:
         """Set each extreme task's w to a random convex combination of the healthy tasks' w.
 
-        The reset rows' Adam moments are cleared too, so old momentum does not carry them
-        straight back. With no healthy task there is nothing to mix, and W is left alone.
-        Written without host synchronisation, so it costs nothing when no task exploded.
+        The reset rows' Adam state restarts as well: no momentum, so old momentum does not
+        carry them straight back, and the same mix of the healthy rows' second moments. (A zero
+        second moment would not be bias-corrected back up, since the step count is shared,
+        and would make the next steps several times the learning rate.) With no healthy task
+        there is nothing to mix, and W is left alone. Written without host synchronisation,
+        so it costs nothing when no task exploded.
         """
         healthy = (~extreme).to(self.composition.dtype)
         mix = torch.rand(self.num_tasks, self.num_tasks, device=extreme.device) * healthy
@@ -321,9 +336,10 @@ class MultiTaskSAC(nn.Module):
         w = self.composition
         w.copy_(torch.where(reset, mix @ w, w))
         state = self.composition_opt.state.get(w, {})
-        for key in ("exp_avg", "exp_avg_sq"):
-            if key in state:
-                state[key].masked_fill_(reset, 0.0)
+        if "exp_avg" in state:
+            state["exp_avg"].masked_fill_(reset, 0.0)
+            v = state["exp_avg_sq"]
+            v.copy_(torch.where(reset, mix @ v, v))
 
 
 class NumpyActor:

@@ -111,6 +111,51 @@ def test_reset_is_a_convex_combination_of_healthy_tasks():
     assert (coef >= -1e-6).all() and math.isclose(float(coef.sum()), 1.0, abs_tol=1e-5)
     state = agent.composition_opt.state[agent.composition]
     assert torch.equal(state["exp_avg"][1], torch.zeros(K))
+    # The second moment is the same mix of the healthy rows' (checked before they step on).
+    v = state["exp_avg_sq"].double()
+    assert (v[1] > 0).all()
+
+
+def test_reset_task_steps_no_further_than_the_learning_rate_late_in_a_run():
+    """Adam's bias correction is shared by all rows; late in a run it no longer scales a
+    cleared second moment back up, so the reset row must not restart from a zero one."""
+    agent = make_agent("paco")
+    for _ in range(5):
+        agent.update(make_batch())
+    state = agent.composition_opt.state[agent.composition]
+    state["step"].fill_(10_000)  # as after a long run
+    agent.update(make_batch(), loss_scale=huge_loss_on(1))
+    after_reset = agent.composition.detach().clone()
+    agent.update(make_batch(2))
+    step = (agent.composition.detach() - after_reset)[1].abs()
+    assert step.max() <= agent.cfg.composition_lr
+
+
+@pytest.mark.parametrize("variant", ["paco", "maskout"])
+def test_masked_task_sits_the_update_out(variant):
+    """Momentum from earlier updates must not move a masked task's own w and α."""
+    agent = make_agent(variant)
+    for _ in range(5):
+        agent.update(make_batch())
+    w, log_alpha = agent.composition.detach().clone(), agent.log_alpha.detach().clone()
+    stats = agent.update(make_batch(), loss_scale=huge_loss_on(1))
+    assert stats["extreme"].tolist() == [False, True, False]
+    assert agent.log_alpha[1] == log_alpha[1]
+    assert (agent.log_alpha[[0, 2]] != log_alpha[[0, 2]]).all()
+    if variant == "maskout":  # paco resets the row instead (tested above)
+        assert torch.equal(agent.composition[1], w[1])
+    assert (agent.composition[[0, 2]] != w[[0, 2]]).all()
+
+
+def test_tasks_start_identical():
+    """Identical groups (A.2.1) and rows of W that sum to 1: every task's θ is the same."""
+    agent = make_agent("paco")
+    torch.testing.assert_close(agent.composition.sum(1), torch.ones(T))
+    assert agent.composition.std(0).min() > 0  # the rows differ, so the groups can specialise
+    obs = torch.randn(1, 5, 39).expand(T, -1, -1)
+    actions = agent.act(obs, deterministic=True)
+    for t in range(1, T):
+        torch.testing.assert_close(actions[t], actions[0], atol=1e-5, rtol=0)
 
 
 def test_reset_with_no_healthy_task_leaves_w():
@@ -147,13 +192,14 @@ def test_target_critic_moves_by_tau():
         torch.testing.assert_close(t, b + tau * (s.detach() - b))
 
 
-def test_learning_reduces_critic_loss_on_a_fixed_batch():
+def test_learning_fits_the_critic_to_a_fixed_batch():
+    """With terminal transitions the target is the reward itself, so the critic must fit it."""
     agent = make_agent()
-    batch = make_batch()
-    first = agent.update(batch)["critic_loss"].mean()
-    for _ in range(60):
-        last = agent.update(batch)["critic_loss"].mean()
-    assert last < first
+    batch = {**make_batch(), "done": torch.ones(T, B)}
+    first = agent.update(batch)["critic_loss"]
+    for _ in range(200):
+        last = agent.update(batch)["critic_loss"]
+    assert (last < 0.1 * first).all()
 
 
 def test_buffer_samples_balanced_and_grouped_by_task():
