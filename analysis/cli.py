@@ -186,10 +186,18 @@ class _Planner:
         return loaded
 
     def checkpoint_out(self, ck: Checkpoint, checkpoints: list[Checkpoint]) -> Path:
+        """Where one checkpoint's figures go: its run's ``analysis/``, or under ``--out`` one
+        folder per run, named after the run (after its path below the runs' common folder when
+        two runs share a name, so that no run's figures overwrite another's)."""
         if self.args.out is None:
             return ck.run_dir / "analysis"
-        several = len({c.run_dir for c in checkpoints}) > 1
-        return self.args.out / ck.run_dir.name if several else self.args.out
+        run_dirs = list(dict.fromkeys(c.run_dir.resolve() for c in checkpoints))
+        if len(run_dirs) == 1:
+            return self.args.out
+        own = ck.run_dir.resolve()
+        if sum(d.name == own.name for d in run_dirs) == 1:
+            return self.args.out / own.name
+        return self.args.out / own.relative_to(os.path.commonpath(run_dirs))
 
     def composition_jobs(self, wanted: set[str]) -> list[_Job]:
         from analysis import heatmap, pca
@@ -251,7 +259,7 @@ class _Planner:
             print(f"note: the runs cover {len(settings)} settings ("
                   + "; ".join(s.label for s in settings) + "); writing one table per setting "
                   "and one curve figure per setting", file=sys.stderr)
-        out = self.args.out or Path(os.path.commonpath([r.path for r in runs])) / "analysis"
+        out = self.args.out or Path(os.path.commonpath([r.path.resolve() for r in runs])) / "analysis"
         jobs = []
         if "tables" in wanted:
             jobs.append(_Job(out, functools.partial(tables.write, runs, at_steps=at_steps)))

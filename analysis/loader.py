@@ -123,10 +123,21 @@ def load_run(path: Path) -> Run:
         metrics = pd.read_csv(metrics_file)
     except pd.errors.EmptyDataError:
         metrics = pd.DataFrame()
+    except pd.errors.ParserError as e:
+        raise PacoError(f"{metrics_file} is not a readable CSV ({str(e).strip()})") from None
     missing = {"env_steps", "mean_success"} - set(metrics.columns)
     if metrics.empty or missing:
         raise PacoError(f"{metrics_file} holds no evaluations (no rows, or no env_steps and "
                         "mean_success columns)")
+    for column in ("env_steps", "mean_success"):
+        values = pd.to_numeric(metrics[column], errors="coerce")
+        bad = ~np.isfinite(values.to_numpy(dtype=float))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise PacoError(f"{metrics_file}: {column} in data row {row + 1} is "
+                            f"{metrics[column].iloc[row]!r}, not a number")
+        metrics[column] = values
+    metrics["env_steps"] = metrics["env_steps"].astype(int)
     return Run(path, config, tasks, metrics.sort_values("env_steps", ignore_index=True))
 
 

@@ -149,8 +149,13 @@ def _columns(df: pd.DataFrame) -> list[tuple[str, str]]:
             lo, hi = part["env_steps_min"].min(), part["env_steps_max"].max()
             span = format_steps(lo) if lo == hi else f"{format_steps(lo)}–{format_steps(hi)}"
             out.append((step, f"final ({span})"))
-        else:
-            out.append((step, format_steps(int(step))))
+        else:  # the nearest evaluation stands in for the asked step; say so when it differs
+            lo, hi = part["env_steps_min"].min(), part["env_steps_max"].max()
+            label = format_steps(int(step))
+            if not (pd.isna(lo) or lo == hi == int(step)):
+                used = format_steps(lo) if lo == hi else f"{format_steps(lo)}–{format_steps(hi)}"
+                label += f" (at {used})"
+            out.append((step, label))
     return out
 
 
@@ -167,10 +172,13 @@ def grid(df: pd.DataFrame) -> tuple[list[str], list[list[str]], list[str]]:
     body = []
     notes = [] if with_paper else ["The paper reports no numbers for this setting."]
     for (method, k), part in df.groupby(["method", "num_groups"], sort=False, dropna=False):
-        row = [str(method), "–" if pd.isna(k) else str(k), str(part["n_seeds"].max())]
+        seeds = int(part["n_seeds"].max())
+        row = [str(method), "–" if pd.isna(k) else str(k), str(seeds)]
         for step, _ in columns:
             r = part[part["step"] == step].iloc[0]
-            row.append(cell(r["success_mean"], r["success_std"]))
+            fewer = 0 < r["n_seeds"] < seeds  # some seeds stopped before this step
+            row.append(cell(r["success_mean"], r["success_std"])
+                       + (f" (n={r['n_seeds']})" if fewer else ""))
             if with_paper:
                 row.append(cell(r["paper_mean"], r["paper_std"]))
             if step == FINAL and not pd.isna(r["paper_table"]):
@@ -186,7 +194,9 @@ def caption(df: pd.DataFrame) -> str:
     """What the numbers of one setting's table are."""
     runs = int(df[df["step"] == FINAL]["n_seeds"].sum())
     return (f"Success rate (%) of {runs} run{'s' if runs != 1 else ''}: mean ± {STD_KIND} "
-            "over seeds; a value without ± comes from one seed. 'paper': the PaCo paper's "
+            "over seeds; a value without ± comes from one seed, and (n=N) marks a value over "
+            "fewer seeds than its row's. A step column uses each run's nearest evaluation "
+            "(shown in brackets when it is not the step itself). 'paper': the PaCo paper's "
             "numbers as published (Meta-World V2, 10 seeds).")
 
 

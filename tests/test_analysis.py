@@ -119,6 +119,18 @@ def test_default_checkpoint_is_the_newest_run(three_task_run, tmp_path, monkeypa
     assert printed == [f"checkpoints/r1/analysis/heatmap_step_000000000150.{s}" for s in ("png", "pdf")]
 
 
+def test_runs_sharing_a_name_keep_their_own_figures(three_task_run, tmp_path, capsys):
+    for name in ("a/run", "b/run", "c/other"):
+        shutil.copytree(three_task_run, tmp_path / name, ignore=shutil.ignore_patterns("analysis"))
+    rc, printed, _ = analyze(capsys, "--heatmap", "--out", str(tmp_path / "out"),
+                             *[a for name in ("a/run", "b/run", "c/other")
+                               for a in ("--checkpoint", str(tmp_path / name))])
+    assert rc == 0
+    pngs = sorted(Path(p).relative_to(tmp_path / "out").parent.as_posix()
+                  for p in printed if p.endswith(".png"))
+    assert pngs == ["a/run", "b/run", "other"]
+
+
 def test_checkpoint_label_and_run_folder_survive_a_rename(three_task_run, tmp_path):
     from analysis.loader import load_checkpoints
 

@@ -96,7 +96,31 @@ def test_steps_without_a_near_evaluation_leave_the_run_out(sweep, capsys):
     assert paco.loc["1080000", "n_seeds"] == 3 and paco.loc["1080000", "env_steps_max"] == 1_000_000
     assert paco.loc["1500000", "n_seeds"] == 0 and np.isnan(paco.loc["1500000", "success_mean"])
     assert paco.loc["final", "n_seeds"] == 4 and paco.loc["final", "env_steps_min"] == 500_000
-    assert "| 1.5M |" in (sweep / "analysis" / "success_table.md").read_text()
+    markdown = (sweep / "analysis" / "success_table.md").read_text()
+    # The header names the evaluation that stood in for 1.08M; a cell over fewer seeds than
+    # its row's four says how many.
+    assert "| 1M | paper 1M | 1.08M (at 1M) | paper 1.08M | 1.5M |" in markdown
+    assert ("| PaCo | 5 | 4 | 35.0 ± 43.6 | – | 50.0 ± 36.1 (n=3) | 30.5 ± 9.5 | "
+            "50.0 ± 36.1 (n=3) | – | – | – | 73.8 ± 22.9 |") in markdown
+
+
+def test_relative_and_absolute_run_paths_together(sweep, capsys, monkeypatch):
+    monkeypatch.chdir(sweep.parent)
+    rc, printed, err = analyze(capsys, "--tables", "--runs", "sweep/paco-s0", str(sweep / "paco-s1"))
+    assert rc == 0 and err == ""
+    assert printed[0] == str(sweep / "analysis" / "success_table.md")
+
+
+@pytest.mark.parametrize("row, message", [
+    ("abc,1,0.5", "env_steps in data row 4 is 'abc', not a number"),
+    ("1000,1,x", "mean_success in data row 4 is 'x', not a number"),
+    ("1000,1,0.5,7,8", "is not a readable CSV"),
+])
+def test_malformed_metrics_is_a_one_line_error(sweep, capsys, row, message):
+    metrics = sweep / "paco-s0" / "metrics.csv"
+    metrics.write_text(metrics.read_text() + row + "\n")
+    rc, _, err = analyze(capsys, "--tables", "--runs", str(sweep))
+    one_line_error(rc, err, message)
 
 
 def test_mixed_benchmarks_give_one_table_each(sweep, capsys):
