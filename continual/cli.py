@@ -59,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from continual.extend import default_out, extend, load_base, new_task_list
     from continual.report import format_report, reference_curve
     from paco.checkpoint import DEFAULT_ROOT, latest_run, resolve_checkpoint
+    from paco.config import MAX_GROUPS
 
     opts = validate(ExtendOptions(
         search=args.search, search_steps=args.search_steps, threshold=args.threshold,
@@ -68,7 +69,15 @@ def run(args: argparse.Namespace) -> int:
     file = resolve_checkpoint(args.checkpoint or latest_run())
     print(f"checkpoint: {file}", flush=True)
     base = load_base(file)
-    tasks = new_task_list(list(SEQUENCES[args.sequence]) if args.sequence else args.new_task, base)
+    if args.sequence:
+        tasks = new_task_list(list(SEQUENCES[args.sequence]), base, sequence=args.sequence)
+    else:
+        tasks = new_task_list(args.new_task, base)
+    most = base.config.agent.num_groups + opts.grow_groups * len(tasks)
+    if most > MAX_GROUPS:
+        raise PacoError(f"K could grow from {base.config.agent.num_groups} to {most} over "
+                        f"{len(tasks)} stage(s), past the limit of {MAX_GROUPS}; lower "
+                        "--grow-groups or add fewer tasks")
     references = dict(reference_curve(r) for r in args.reference)
     for task in references:
         if task not in tasks:

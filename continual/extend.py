@@ -73,9 +73,18 @@ def load_base(path: Path) -> Base:
     return Base(file, ckpt, config, agent_from_checkpoint(ckpt, file))
 
 
-def new_task_list(names: list[str], base: Base) -> list[str]:
-    """Resolve the new tasks; a task the checkpoint already has is an error."""
+def new_task_list(names: list[str], base: Base, sequence: str | None = None) -> list[str]:
+    """Resolve the new tasks; a task the checkpoint already has is an error, except in a
+    named ``sequence``, which skips it with a note (CW10 shares tasks with MT10)."""
     tasks = list(resolve_tasks(names))
+    if sequence is not None:
+        known = [t for t in tasks if t in base.tasks]
+        tasks = [t for t in tasks if t not in base.tasks]
+        if not tasks:
+            raise PacoError(f"every task of {sequence} is already in {base.file}")
+        if known:
+            print(f"note: {sequence}: skipping {', '.join(known)}, already in {base.file}",
+                  file=sys.stderr)
     for task in tasks:
         if task in base.tasks:
             raise PacoError(f"{task} is already in {base.file} (its tasks: {', '.join(base.tasks)}); "

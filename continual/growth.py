@@ -3,7 +3,8 @@
 A grown layer holds the old K groups followed by the new ones. The old tasks get zeros in
 the new columns of W, so they compose the same weights. The new groups start as the layer
 composed at the best subspace point w*, so a new task whose w is one-hot on a new group starts
-out acting exactly as θ = Φ w*.
+out acting as θ = Φ w* (exactly on the batched path, which composes with the same matmul; to
+float rounding on the one-sample acting path, which sums the groups one by one).
 
 Freezing part of a Parameter: a gradient hook zeroes the old groups' gradient, and the
 optimiser is a fresh Adam. Adam whose gradient has always been zero has zero moments, and its

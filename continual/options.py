@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from paco.config import MAX_GROUPS
 from paco.errors import PacoError
 
 SEARCHES = ("gradient", "cmaes")
@@ -47,7 +48,7 @@ def validate(o: ExtendOptions) -> ExtendOptions:
         (o.search in SEARCHES, f"--search must be one of {', '.join(SEARCHES)}"),
         (0.0 <= o.threshold <= 1.0, f"--threshold must be in [0, 1], got {o.threshold:g}"),
         (o.search_steps >= 0, "--search-steps must be >= 0"),
-        (0 <= o.grow_groups <= 1024, "--grow-groups must be in [0, 1024]"),
+        (0 <= o.grow_groups <= MAX_GROUPS, f"--grow-groups must be in [0, {MAX_GROUPS}]"),
         (o.grow_steps >= 0, "--grow-steps must be >= 0"),
         (o.eval_every >= 1, "--eval-every must be >= 1"),
         (o.eval_episodes is None or o.eval_episodes >= 1, "--eval-episodes must be >= 1"),

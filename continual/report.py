@@ -53,17 +53,23 @@ def reference_curve(run_dir: Path) -> tuple[str, Curve]:
         saved = json.loads((run_dir / CONFIG_FILE).read_text())
         with open(run_dir / METRICS_FILE, newline="") as f:
             rows = list(csv.DictReader(f))
-    except (OSError, ValueError) as e:
+        tasks = saved["tasks"]
+        if not isinstance(tasks, list):
+            raise ValueError("its tasks are not a list")
+    except (OSError, ValueError, KeyError, TypeError) as e:
         raise PacoError(f"--reference {run_dir} is not a readable paco run folder: {e}") from None
-    tasks = saved.get("tasks", [])
     if len(tasks) != 1:
         raise PacoError(f"--reference {run_dir} trains {len(tasks)} tasks; it must train exactly "
                         "one (the new task, from scratch)")
-    task = resolve_task(tasks[0], notify=False)
+    task = resolve_task(str(tasks[0]), notify=False)
     column = f"success_{task}"
     if not rows or column not in rows[0]:
         raise PacoError(f"--reference {run_dir} has no evaluations of {task} in {METRICS_FILE}")
-    return task, [(float(r["env_steps"]), float(r[column])) for r in rows]
+    try:  # an empty cell is an evaluation that did not log this column; it is left out
+        return task, [(float(r["env_steps"]), float(r[column])) for r in rows if r[column]]
+    except (TypeError, ValueError) as e:
+        raise PacoError(f"--reference {run_dir / METRICS_FILE} holds a value that is not a "
+                        f"number ({e})") from None
 
 
 def _pct(x: float | None) -> str:
@@ -92,7 +98,7 @@ def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
         lines.append(f"  growth:       {g['steps']} SAC steps, best success {g['best']['success']:.2f}")
     lines += [
         f"  new task:     success {stage['success']:.2f} as `paco eval` measures it "
-        f"({stage['episodes']} episodes, on goals the search never scored)",
+        f"({stage['episodes']} episodes, not the ones the search scored)",
         f"  env steps:    {stage['steps']} learning + {stage['eval_steps']} in evaluations",
         f"  K:            {stage['k_before']} -> {stage['k_after']}",
         f"  forgetting:   max |Δaction| on the old tasks = {old['max_abs_action_diff']:g} "

@@ -62,8 +62,10 @@ class Scorer:
     The copies are made with the run's seed, so their k-th episodes share a goal. Their goal
     generators are rewound before every call, and every reset uses the same seed, so each
     call replays the same ``episodes`` episodes. Those episodes skip the first ``episodes``
-    goals, which are the ones the success tables (and ``paco eval``) use, so the search never
-    sees the goals it is reported on. ``env_steps`` counts every step taken.
+    goal draws, which are the ones the success tables (and ``paco eval``) use, so the search
+    is reported on other episodes than it scored. (Meta-World draws each goal from the task's
+    50 with replacement, so the two sets can share a goal by chance.) ``env_steps`` counts
+    every step taken.
     """
 
     def __init__(self, task: str, env: EnvConfig, env_seed: int, episodes: int, reset_seed: int):

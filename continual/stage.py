@@ -86,7 +86,7 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
                     scorer: Scorer, make_learner: Callable[[], TaskLearner],
                     bar: tqdm) -> GrowthResult:
     """Add the new groups, start w_new one-hot on the first of them (the best subspace point,
-    exactly), train with SAC with the old groups frozen, and keep the best evaluated point."""
+    to float rounding), train with SAC with the old groups frozen, and keep the best evaluated point."""
     k, groups = agent.cfg.num_groups, opts.grow_groups
     actor = grow(agent.actor, found.w, groups)
     critic = grow(agent.critic, found.w, groups, source=found.critic)

@@ -84,6 +84,9 @@ class TrainConfig:
     """Store the replay buffer in checkpoints, so a resumed run continues exactly."""
 
 
+MAX_GROUPS = 1024
+"""The largest K a config may hold (``paco extend`` keeps grown runs within it too)."""
+
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
     # Three tasks that multi-task SAC learns within this budget on a 2-core CPU. The paper's
@@ -244,7 +247,7 @@ def validate(config: TrainConfig) -> TrainConfig:
         (e.reward_version in ("v1", "v2"), "env.reward_version must be v1 or v2"),
         (e.vector_strategy in ("sync", "async"), "env.vector_strategy must be sync or async"),
         (1 <= e.episode_length <= 100_000, "env.episode_length must be in [1, 100000]"),
-        (1 <= a.num_groups <= 1024, "agent.num_groups (K) must be in [1, 1024]"),
+        (1 <= a.num_groups <= MAX_GROUPS, f"agent.num_groups (K) must be in [1, {MAX_GROUPS}]"),
         (len(a.hidden) >= 1 and all(1 <= h <= 65536 for h in a.hidden),
          "agent.hidden must be one or more sizes in [1, 65536]"),
         (a.batch_size >= 1, "agent.batch_size must be >= 1"),

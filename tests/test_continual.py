@@ -22,6 +22,7 @@ from paco.checkpoint import checkpoint_name, read_checkpoint, run_checkpoints, s
 from paco.cli import main
 from paco.config import EnvConfig, apply_overrides, preset
 from paco.envs import ACTION_DIM, OBS_DIM
+from paco.errors import PacoError
 from paco.train import checkpoint_payload
 
 
@@ -248,6 +249,17 @@ def test_forward_transfer_is_the_normalised_area_between_curves(tmp_path):
     (run / "metrics.csv").write_text(
         "env_steps,updates,mean_success,success_reach-wall-v3\n50,0,0.0,0.0\n100,50,1.0,1.0\n")
     assert reference_curve(run) == ("reach-wall-v3", [(50.0, 0.0), (100.0, 1.0)])
+    # a row without this task's column (empty cell) is left out; junk is a clear error
+    with open(run / "metrics.csv", "a") as f:
+        f.write("150,100,0.5,\n")
+    assert reference_curve(run)[1] == [(50.0, 0.0), (100.0, 1.0)]
+    with open(run / "metrics.csv", "a") as f:
+        f.write("200,150,0.5,high\n")
+    with pytest.raises(PacoError, match="not a number"):
+        reference_curve(run)
+    (run / "config.json").write_text("[1, 2]")
+    with pytest.raises(PacoError, match="not a readable paco run folder"):
+        reference_curve(run)
 
 
 def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path):
@@ -298,12 +310,29 @@ def _one_line_error(capsys, argv: list[str], *expected: str) -> None:
         assert text in err[0], err[0]
 
 
+def test_a_sequence_skips_the_tasks_the_checkpoint_has(smoke, capsys):
+    from continual.extend import load_base, new_task_list
+    from continual.options import SEQUENCES
+
+    base = load_base(run_checkpoints(smoke)[-1])
+    cw10 = list(SEQUENCES["cw10"])
+    known = [t for t in cw10 if t in base.tasks]
+    assert known  # the smoke preset shares push-v3 with CW10
+    assert new_task_list(cw10, base, sequence="cw10") == [t for t in cw10 if t not in known]
+    assert f"note: cw10: skipping {', '.join(known)}, already in" in capsys.readouterr().err
+    with pytest.raises(PacoError, match="every task of mine is already in"):
+        new_task_list(list(base.tasks), base, sequence="mine")
+    with pytest.raises(PacoError, match="is already in"):
+        new_task_list(cw10, base)
+
+
 def test_bad_inputs_are_one_line_errors(smoke, tmp_path, capsys):
     base = ["extend", "--checkpoint", str(smoke), "--out", str(tmp_path / "o"), "--no-progress"]
     _one_line_error(capsys, [*base, "--new-task", "drawer-clse-v3"],
                     "unknown task", "drawer-close-v3")
     _one_line_error(capsys, [*base, "--new-task", "push-v3"], "already in", "paco eval")
-    _one_line_error(capsys, [*base, "--sequence", "cw10"], "push-v3 is already in")
+    _one_line_error(capsys, [*base, "--new-task", "reach-wall-v3", "--new-task", "faucet-open-v3",
+                             "--grow-groups", "1000"], "past the limit of 1024")
     for bad in ("1.5", "-0.1", "nan"):
         _one_line_error(capsys, [*base, "--new-task", "reach-wall-v3", "--threshold", bad],
                         "--threshold must be in [0, 1]")
