@@ -126,10 +126,16 @@ def run(args: argparse.Namespace) -> int:
         raise PacoError("--at-steps applies to --tables")
     if args.video_tasks is not None and "video" not in wanted:
         raise PacoError("--video-tasks applies to --video")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise PacoError(f"--out {args.out} is a file, not a folder")
     planner = _Planner(args, explicit)
     jobs = planner.plan(wanted)
     for job in jobs:
-        for path in job.write(job.out):
+        try:
+            paths = job.write(job.out)
+        except OSError as e:  # e.g. a file where an output folder should go, or a full disk
+            raise PacoError(f"cannot write to {e.filename or job.out}: {e.strerror}") from None
+        for path in paths:
             print(path, flush=True)
     return 0
 

@@ -20,7 +20,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from analysis.loader import Checkpoint
-from paco.envs import make_render_env, short_name
+from paco.envs import make_render_env, resolve_task, short_name
 from paco.errors import PacoError
 
 FPS = 25
@@ -125,6 +125,8 @@ def select_tasks(ck: Checkpoint, names: str | None) -> list[str]:
     chosen = []
     for name in (n.strip() for n in names.split(",") if n.strip()):
         task = name if name in ck.tasks else by_short.get(short_name(name))
+        if task is not None and name.endswith("-v2"):
+            resolve_task(name)  # the paper's name: the one-line notice of which task it means
         if task is None:
             raise PacoError(f"--video-tasks: {name} is not a task of {ck.path}; it has "
                             f"{', '.join(map(short_name, ck.tasks))}")

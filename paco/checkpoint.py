@@ -13,6 +13,7 @@ import io
 import json
 import os
 import pickle
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -86,10 +87,24 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     if hashlib.sha256(body).hexdigest().encode() != digest:
         raise PacoError(f"checkpoint {path} is corrupted or truncated (checksum mismatch)")
     try:
-        return torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
+        payload = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise PacoError(f"checkpoint {path} holds objects that are not plain data: {first}") from None
+        raise PacoError(f"checkpoint {path} holds objects that are not plain data: "
+                        f"{error_summary(e)}") from None
+    if not isinstance(payload, dict) or not {"config", "tasks", "agent"} <= payload.keys():
+        raise PacoError(f"{path} holds no paco checkpoint (no config, tasks and agent)")
+    return payload
+
+
+def error_summary(e: BaseException) -> str:
+    """One line from an exception's message: its first line, joined with the second when the
+    first only introduces it (as torch's ``Error(s) in loading state_dict ...:`` does), with
+    terminal colour codes removed."""
+    lines = [ln.strip() for ln in re.sub(r"\x1b\[[0-9;]*m", "", str(e)).splitlines() if ln.strip()]
+    if not lines:
+        return type(e).__name__
+    text = f"{lines[0]} {lines[1]}" if lines[0].endswith(":") and len(lines) > 1 else lines[0]
+    return text if len(text) <= 300 else text[:297] + "..."
 
 
 def checkpoint_name(env_steps: int) -> str:

@@ -66,7 +66,7 @@ def add_train_options(p: argparse._ActionsContainer, *,
         if flags[0].lstrip("-").replace("-", "_") not in skip:
             added.append(p.add_argument(*flags, **kwargs))
 
-    add("--preset", default="paper", help="named configuration (default: paper)")
+    add("--preset", help="named configuration (default: paper)")
     add("--config", type=Path, help="TOML file with [env] and [agent] tables")
     add("--set", action="append", default=[], metavar="KEY=VALUE",
         help="override one config key, e.g. --set agent.num_groups=3 (repeatable)")
@@ -127,11 +127,15 @@ def _version() -> str:
     return __version__
 
 
-def train_config_from_args(args: argparse.Namespace):
-    """The `TrainConfig` that a ``paco train`` command line describes."""
+DEFAULT_PRESET = "paper"
+
+
+def train_config_from_args(args: argparse.Namespace, base=None):
+    """The `TrainConfig` that a ``paco train`` command line describes: its options applied to
+    ``base``, or to ``--preset`` (default paper) when there is none."""
     from paco import config as C
 
-    cfg = C.preset(args.preset)
+    cfg = base if base is not None else C.preset(args.preset or DEFAULT_PRESET)
     if args.config:
         cfg = C.apply_overrides(cfg, C.load_toml(args.config))
     cfg = C.apply_overrides(cfg, C.parse_set(args.set))
@@ -183,25 +187,40 @@ def parse_fault(text: str | None, tasks: list[str]):
     return fault
 
 
-def run_train(args: argparse.Namespace) -> int:
+def resumed_config(args: argparse.Namespace, saved):
+    """The saved config of a run to resume, with ``--steps`` if given.
+
+    A resumed run keeps its config, so other options must describe the same run (``paco
+    sweep`` repeats a trial's options when it resumes it); one that changes it is an error.
+    """
     from dataclasses import replace
 
-    from paco.checkpoint import CONFIG_FILE, DEFAULT_ROOT
-    from paco.config import from_dict, validate
+    from paco.config import flatten, to_dict, validate
+
+    asked = train_config_from_args(args, base=None if args.preset else saved)
+    old, new = flatten(to_dict(saved)), flatten(to_dict(asked))
+    changed = [f"{k} (the run has {old.get(k)!r})" for k in new
+               if k != "total_steps" and new[k] != old.get(k)]
+    if changed:
+        raise PacoError("a resumed run keeps its config, and the options given change "
+                        f"{', '.join(changed)}; drop them (only --steps may change)")
+    return saved if args.steps is None else validate(replace(saved, total_steps=args.steps))
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from paco.checkpoint import DEFAULT_ROOT
     from paco.envs import task_list
     from paco.evaluate import format_table
-    from paco.train import train
+    from paco.train import read_run_config, train
 
     if args.resume:
         run_dir = args.resume
-        if not (run_dir / CONFIG_FILE).exists():
-            raise PacoError(f"cannot resume: {run_dir} is not a paco run folder (no {CONFIG_FILE})")
-        cfg = from_dict(json.loads((run_dir / CONFIG_FILE).read_text())["config"])
-        if args.steps is not None:  # train a finished run further
-            cfg = validate(replace(cfg, total_steps=args.steps))
+        if args.run_dir is not None and args.run_dir.resolve() != run_dir.resolve():
+            raise PacoError("--resume RUN_DIR names the run folder; drop --run-dir")
+        cfg = resumed_config(args, read_run_config(run_dir))
     else:
         cfg = train_config_from_args(args)
-        run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset, cfg)
+        run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset or DEFAULT_PRESET, cfg)
     tasks = list(task_list(cfg.env))
     fault = parse_fault(args.inject_fault, tasks)
     result = train(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,

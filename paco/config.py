@@ -141,8 +141,10 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             return flatten(tomllib.load(f))
     except FileNotFoundError:
         raise PacoError(f"config file not found: {path}") from None
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise PacoError(f"config file {path} is not valid TOML: {e}") from None
+    except OSError as e:
+        raise PacoError(f"cannot read config file {path}: {e.strerror}") from None
 
 
 def parse_set(items: list[str]) -> dict[str, str]:

@@ -9,9 +9,9 @@ import numpy as np
 import torch
 
 from paco.agent import MultiTaskSAC
-from paco.checkpoint import read_checkpoint, resolve_checkpoint
+from paco.checkpoint import error_summary, read_checkpoint, resolve_checkpoint
 from paco.config import TrainConfig, from_dict
-from paco.envs import ACTION_DIM, OBS_DIM, resolve_task
+from paco.envs import ACTION_DIM, ALL_TASKS, OBS_DIM, resolve_task
 from paco.errors import PacoError
 
 
@@ -27,9 +27,13 @@ def agent_from_checkpoint(ckpt: dict[str, Any], source: Path | str = "checkpoint
         if "optimizers" in ckpt:
             for name, opt in agent.optimizers().items():
                 opt.load_state_dict(ckpt["optimizers"][name])
-    except (KeyError, RuntimeError, ValueError, TypeError) as e:
-        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise PacoError(f"{source} does not fit this version of paco: {first}") from None
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as e:
+        raise PacoError(f"{source} does not fit this version of paco: {error_summary(e)}") \
+            from None
+    unknown = [t for t in ckpt["tasks"] if t not in ALL_TASKS]
+    if unknown:
+        raise PacoError(f"{source} lists tasks that are not Meta-World v3 tasks: "
+                        f"{', '.join(map(str, unknown[:3]))}")
     return agent
 
 
@@ -50,6 +54,7 @@ class Policy:
         self.path = path
         self.env_steps = env_steps
         """The env steps (all tasks together) the checkpoint was trained for."""
+        self._aliases_noted: set[str] = set()
 
     @property
     def num_groups(self) -> int:
@@ -66,7 +71,8 @@ class Policy:
             if not 0 <= task < len(self.tasks):
                 raise PacoError(f"task index {task} out of range for {len(self.tasks)} tasks")
             return int(task)
-        name = resolve_task(task, notify=False)
+        name = resolve_task(task, notify=task not in self._aliases_noted)
+        self._aliases_noted.add(task)  # the -v2 notice once per name, not on every step
         if name not in self.tasks:
             raise PacoError(f"task {name} is not in this checkpoint; it has {', '.join(self.tasks)}")
         return self.tasks.index(name)

@@ -69,6 +69,9 @@ def versions() -> dict[str, str]:
 
 
 def resolve_device(name: str) -> torch.device:
+    """``auto`` (a GPU if torch sees one), ``cpu``, ``cuda`` or ``cuda:N``."""
+    if not (name in ("auto", "cpu", "cuda") or name.startswith("cuda:")):
+        raise PacoError(f"--device must be auto, cpu or cuda (or cuda:N), got {name!r}")
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
@@ -161,8 +164,13 @@ class MetricsLog:
         """Keep the rows up to a checkpoint's step (later ones are redone after resume)."""
         if not self.path.exists():
             return
-        with open(self.path, newline="") as f:
-            self.rows = [r for r in csv.DictReader(f) if int(r["env_steps"]) <= up_to_env_steps]
+        try:
+            with open(self.path, newline="") as f:
+                self.rows = [r for r in csv.DictReader(f)
+                             if int(r["env_steps"]) <= up_to_env_steps]
+        except (KeyError, TypeError, ValueError, csv.Error, UnicodeDecodeError) as e:
+            raise PacoError(f"cannot resume: {self.path} is not a readable metrics file ({e}); "
+                            "move it aside to start the metrics afresh") from None
         self._write()
 
     def append(self, row: dict[str, Any]) -> None:
@@ -185,11 +193,11 @@ class MetricsLog:
 def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
     """Refuse to clobber an existing run unless ``--resume`` or ``--overwrite`` says so."""
     if resume:
-        if not (run_dir / CONFIG_FILE).exists():
-            raise PacoError(f"cannot resume: {run_dir} is not a paco run folder (no {CONFIG_FILE})")
         for stale in run_dir.rglob(".*.tmp"):  # left by a write that a kill interrupted
             stale.unlink(missing_ok=True)
         return
+    if run_dir.exists() and not run_dir.is_dir():
+        raise PacoError(f"run folder {run_dir} is a file, not a folder")
     if run_dir.exists() and any(run_dir.iterdir()):
         if not overwrite:
             raise PacoError(
@@ -243,12 +251,29 @@ def checkpoint_payload(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str
 
 
 def _newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
+    """The newest checkpoint that reads back. A broken one is renamed ``*.corrupt`` (kept, but
+    no longer counted among the newest checkpoints a run keeps)."""
     for path in reversed(run_checkpoints(run_dir)):
         try:
             return read_checkpoint(path)
         except PacoError as e:
-            print(f"warning: {e}; trying an older checkpoint", file=sys.stderr)
+            aside = path.with_name(path.name + ".corrupt")
+            path.rename(aside)
+            print(f"warning: {e}; moved it aside to {aside.name} and trying an older checkpoint",
+                  file=sys.stderr)
     return None
+
+
+def read_run_config(run_dir: Path) -> TrainConfig:
+    """The config saved in a run folder's ``config.json``; a missing or broken one is an error."""
+    path = Path(run_dir) / CONFIG_FILE
+    try:
+        return from_dict(json.loads(path.read_text())["config"])
+    except FileNotFoundError:
+        raise PacoError(f"cannot resume: {run_dir} is not a paco run folder (no {CONFIG_FILE})") \
+            from None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, PacoError) as e:
+        raise PacoError(f"cannot resume: {path} is not a readable paco run config ({e})") from None
 
 
 def train(
@@ -270,22 +295,35 @@ def train(
     a larger ``total_steps``, to train a finished run further.
     """
     run_dir = Path(run_dir)
-    prepare_run_dir(run_dir, resume, overwrite)
-    if progress:
-        print(f"run folder: {run_dir}", file=sys.stderr)
-    ckpt = None
     if resume:
-        saved = from_dict(json.loads((run_dir / CONFIG_FILE).read_text())["config"])
+        saved = read_run_config(run_dir)
         if config is not None and replace(config, total_steps=0) != replace(saved, total_steps=0):
             raise PacoError("a resumed run keeps its config; only --steps may change")
         config = config or saved
-        ckpt = _newest_valid_checkpoint(run_dir)
     if config is None:
         raise PacoError("train() needs a config for a new run")
     config = validate(config)
     tasks = list(task_list(config.env))
     num_tasks = len(tasks)
-    device = resolve_device(config.device)
+    device = resolve_device(config.device)  # before the run folder: a bad device leaves none
+    prepare_run_dir(run_dir, resume, overwrite)
+    ckpt = _newest_valid_checkpoint(run_dir) if resume else None
+    if ckpt is not None and ckpt["env_steps"] >= config.total_steps:
+        done = ckpt["env_steps"]
+        if config.total_steps != saved.total_steps:
+            raise PacoError(f"--steps {config.total_steps} is not above the {done} env steps "
+                            f"{run_dir} has done")
+        # Nothing to train (a run stopped after its last checkpoint, or resumed twice): report
+        # the final evaluation it logged.
+        print(f"{run_dir} is already finished at {done} env steps; pass --steps N with "
+              f"N > {done} to train it further", file=sys.stderr)
+        log = MetricsLog(run_dir / METRICS_FILE)
+        log.load(done)
+        last = log.rows[-1] if log.rows else {}
+        success = np.array([float(last.get(f"success_{t}") or "nan") for t in tasks])
+        return RunResult(run_dir, tasks, success, done, 0.0, agent_from_checkpoint(ckpt, run_dir))
+    if progress:
+        print(f"run folder: {run_dir}", file=sys.stderr)
     np_rng = seed_everything(config.seed)
 
     agent = MultiTaskSAC(config.agent, num_tasks, OBS_DIM, ACTION_DIM)
@@ -329,6 +367,11 @@ def train(
     start, timer_steps = time.time(), env_steps
     result = RunResult(run_dir, tasks, np.full(num_tasks, np.nan), env_steps, 0.0)
 
+    def diverged(what: str) -> PacoError:
+        kept = run_checkpoints(run_dir)
+        last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
+        return PacoError(f"training diverged at {env_steps} env steps: {what}{last}")
+
     def checkpoint() -> None:
         payload = checkpoint_payload(agent, config, tasks, env_steps, updates, np_rng)
         if config.save_buffer:
@@ -337,9 +380,7 @@ def train(
             payload["env_rng"] = pre_reset_env_rng
         bad = first_non_finite(payload)
         if bad:
-            kept = run_checkpoints(run_dir)
-            last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
-            raise PacoError(f"training diverged at {env_steps} env steps: {bad} is NaN or Inf{last}")
+            raise diverged(f"{bad} is NaN or Inf")
         save_checkpoint(run_dir / "checkpoints" / checkpoint_name(env_steps), payload)
         for old in run_checkpoints(run_dir)[:-KEEP_CHECKPOINTS]:
             old.unlink(missing_ok=True)
@@ -353,6 +394,8 @@ def train(
                 actions = np_rng.uniform(-1.0, 1.0, (num_tasks, ACTION_DIM)).astype(np.float32)
             else:
                 actions = agent.explore(obs, np_rng)
+                if not np.isfinite(actions).all():  # stop before NaN actions reach MuJoCo
+                    raise diverged("the actor's actions are NaN or Inf")
             clock.mark("act")
             next_obs, reward, terminated, truncated, info = envs.step(actions)
             clock.mark("env")

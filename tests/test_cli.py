@@ -1,5 +1,6 @@
 """The paco command as a user runs it: one-line errors with exit 2, eval output, presets."""
 
+import csv
 import json
 
 import pytest
@@ -139,3 +140,121 @@ def test_help_documents_presets_and_keys(capsys):
     out = capsys.readouterr().out
     for needle in ("paper", "quick", "smoke", "agent.num_groups", "env.goals", "--resume"):
         assert needle in out
+
+
+def _copy_run(smoke_run, tmp_path):
+    import shutil
+
+    return shutil.copytree(smoke_run.run_dir, tmp_path / "run")
+
+
+def test_resuming_a_finished_run_reports_its_final_evaluation(capsys, tmp_path, smoke_run):
+    run = _copy_run(smoke_run, tmp_path)
+    config_before = (run / "config.json").read_text()
+    code, out, err = run_cli(capsys, "train", "--resume", str(run), "--no-progress")
+    assert code == 0 and "already finished at 400 env steps" in err
+    with open(run / "metrics.csv", newline="") as f:
+        last = list(csv.DictReader(f))[-1]
+    for task in ("reach-v3", "push-v3"):
+        assert f"{task} {float(last[f'success_{task}']):.2f}" in " ".join(out.split())
+    assert "nan" not in out
+    assert (run / "config.json").read_text() == config_before
+    code, _, err = run_cli(capsys, "train", "--resume", str(run), "--steps", "200")
+    assert_one_line_error(code, err, "--steps 200 is not above the 400 env steps")
+    assert (run / "config.json").read_text() == config_before
+
+
+@pytest.mark.parametrize(("extra", "needles"), [
+    (["--seed", "5", "--variant", "mtsac"], ["keeps its config", "seed (the run has 0)",
+                                             "agent.variant (the run has 'paco')"]),
+    (["--preset", "quick"], ["keeps its config", "env.tasks"]),
+    (["--run-dir", "elsewhere"], ["drop --run-dir"]),
+])
+def test_resume_refuses_options_that_change_the_run(capsys, tmp_path, smoke_run, extra, needles):
+    run = _copy_run(smoke_run, tmp_path)
+    code, _, err = run_cli(capsys, "train", "--resume", str(run), *extra)
+    assert_one_line_error(code, err, *needles)
+
+
+def test_resume_accepts_the_options_the_run_was_made_with(capsys, tmp_path, smoke_run):
+    """What `paco sweep` does when it resumes a trial: it repeats the trial's options."""
+    run = _copy_run(smoke_run, tmp_path)
+    code, _, err = run_cli(capsys, "train", "--resume", str(run), "--preset", "smoke",
+                           "--steps", "600", "--no-progress")
+    assert code == 0 and "resuming" in err
+
+
+@pytest.mark.parametrize("broken", ["{", "{}", '{"config": "x"}'])
+def test_resume_with_a_broken_config_is_one_line(capsys, tmp_path, smoke_run, broken):
+    run = _copy_run(smoke_run, tmp_path)
+    (run / "config.json").write_text(broken)
+    code, _, err = run_cli(capsys, "train", "--resume", str(run))
+    assert_one_line_error(code, err, "not a readable paco run config")
+
+
+def test_resume_with_broken_metrics_is_one_line(capsys, tmp_path, smoke_run):
+    run = _copy_run(smoke_run, tmp_path)
+    (run / "metrics.csv").write_text("env_steps,mean_success\nabc,0.5\n")
+    code, _, err = run_cli(capsys, "train", "--resume", str(run), "--steps", "600",
+                           "--no-progress")
+    assert_one_line_error(code, err, "not a readable metrics file")
+
+
+def test_a_failed_start_leaves_no_run_folder(capsys, tmp_path):
+    run = tmp_path / "run"
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--device", "tpu",
+                           "--run-dir", str(run))
+    assert_one_line_error(code, err, "device")
+    assert not run.exists()
+    code, _, err = run_cli(capsys, "bench", "--size", "tiny", "--case", "layer", "--device", "tpu")
+    assert_one_line_error(code, err, "--device must be auto, cpu or cuda")
+
+
+def test_unusable_paths_are_one_line(capsys, tmp_path, smoke_run):
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--config", str(tmp_path))
+    assert_one_line_error(code, err, "cannot read config file")
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\xff\xfe\x00junk")
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--config", str(binary))
+    assert_one_line_error(code, err, "not valid TOML")
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--run-dir", str(afile))
+    assert_one_line_error(code, err, "is a file, not a folder")
+    code, _, err = run_cli(capsys, "analyze", "--heatmap", "--checkpoint", str(smoke_run.run_dir),
+                           "--out", str(afile))
+    assert_one_line_error(code, err, "is a file, not a folder")
+
+
+def _craft(path, payload):
+    import hashlib
+    import io
+
+    import torch
+
+    from paco.checkpoint import MAGIC
+
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    body = buf.getvalue()
+    path.write_bytes(MAGIC + hashlib.sha256(body).hexdigest().encode() + b"\n" + body)
+    return path
+
+
+def test_crafted_checkpoints_with_a_valid_checksum_are_one_line(capsys, tmp_path, smoke_run):
+    import torch
+
+    from paco.checkpoint import read_checkpoint
+
+    good = read_checkpoint(run_checkpoints(smoke_run.run_dir)[-1])
+    weights = dict(good["agent"])
+    weights["composition"] = torch.zeros(2, 7)  # K = 7 in a K = 2 config
+    cases = [
+        ({**good, "tasks": ["reach-v3", "fly-to-moon-v3"]}, "not Meta-World v3 tasks"),
+        ({**good, "config": "x"}, "does not fit this version of paco"),
+        (torch.zeros(3), "holds no paco checkpoint"),
+        ({**good, "agent": weights}, "size mismatch for composition"),
+    ]
+    for i, (payload, needle) in enumerate(cases):
+        code, _, err = run_cli(capsys, "eval", "--checkpoint", str(_craft(tmp_path / f"{i}.ckpt", payload)))
+        assert_one_line_error(code, err, needle)

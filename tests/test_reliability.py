@@ -103,6 +103,9 @@ def test_resume_skips_a_corrupted_newest_checkpoint(tmp_path, capsys):
     assert "trying an older checkpoint" in err and newest.name in err
     assert result.env_steps == 600
     assert [int(r["env_steps"]) for r in metrics(run)] == [200, 400, 600]
+    # the broken file is kept aside, and does not count among the newest checkpoints kept
+    assert (run / "checkpoints" / f"{newest.name}.corrupt").exists()
+    assert [read_checkpoint(p)["env_steps"] for p in run_checkpoints(run)] == [200, 400, 600]
 
 
 class _RunsCode:
@@ -166,6 +169,15 @@ def test_injected_explosion_stops_vanilla_with_a_clear_message(tmp_path):
         train(cfg, run, progress=False, fault=FaultInjection("push-v3", 300, 1e30))
     kept = run_checkpoints(run)
     assert [read_checkpoint(p)["env_steps"] for p in kept] == [200]  # the last good one
+
+
+def test_nan_actions_stop_the_run_before_they_reach_the_simulator(tmp_path, capfd):
+    cfg = replace(preset("smoke"), total_steps=600)
+    cfg = replace(cfg, agent=replace(cfg.agent, variant="vanilla"))
+    with pytest.raises(PacoError, match=r"diverged at \d+ env steps: the actor's actions .*"
+                                        r"last good checkpoint is .*step_000000000200"):
+        train(cfg, tmp_path / "run", progress=False, fault=FaultInjection("reach-v3", 250, 1e38))
+    assert "unstable" not in capfd.readouterr().err  # MuJoCo's warning about NaN controls
 
 
 def test_second_ctrl_c_exits_at_once(capsys):

@@ -88,8 +88,9 @@ def test_ray_missing_says_how_to_install_it(tmp_path):
                         str(out)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines()[-1] == (
-        "paco sweep: error: Ray is not installed; install it with pip install 'paco[ray]', "
-        "or run the trials one by one with --local-serial")
+        "paco sweep: error: Ray is not installed; install the extra with pip install -e "
+        "'.[ray]' in the paco checkout (or pip install 'ray[default]>=2.9'), or run the trials "
+        "one by one with --local-serial")
     assert not out.exists()
 
 

@@ -46,7 +46,7 @@ def test_smoke_run_writes_a_complete_run_folder(smoke_run):
     assert set(ckpt["optimizers"]) == {"actor", "critic", "alpha", "composition"}
 
 
-def test_load_reproduces_the_trained_policy(smoke_run):
+def test_load_reproduces_the_trained_policy(smoke_run, capsys):
     policy = paco.load(smoke_run.run_dir)
     agent = smoke_run.agent
     assert policy.tasks == ["reach-v3", "push-v3"] and policy.num_groups == 2
@@ -55,7 +55,10 @@ def test_load_reproduces_the_trained_policy(smoke_run):
     for t, task in enumerate(policy.tasks):
         expected = agent.actor.deterministic(torch.from_numpy(obs), agent.composition[t])
         np.testing.assert_array_equal(policy.act(obs, task), expected.detach().numpy())
+    capsys.readouterr()
     assert policy.act(obs[0], "push-v2").shape == (4,)  # alias, single observation
+    policy.act(obs[0], "push-v2")
+    assert capsys.readouterr().err.count("push-v2 is the paper's Meta-World V2 name") == 1
     with pytest.raises(paco.errors.PacoError, match="shape"):
         policy.act(obs[:, :10], 0)
     with pytest.raises(paco.errors.PacoError, match="not in this checkpoint"):

@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         given = train_argv(args)
         out = args.out or Path("checkpoints") / (
-            f"sweep-{args.recipe or args.preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+            f"sweep-{args.recipe or args.preset or 'paper'}-{time.strftime('%Y%m%d-%H%M%S')}")
         sweep = new_sweep(out, given, args.recipe, args.scale, args.variant, args.seeds,
                           _train_parser())
     if all(t.state == "done" for t in sweep.trials):

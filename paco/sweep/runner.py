@@ -27,7 +27,8 @@ METRICS_FILE = "metrics.csv"
 TRIAL_MODULE = "paco.sweep.trial"
 PARENT_ENV = "PACO_SWEEP_PARENT_PID"
 RAY_MISSING = (
-    "Ray is not installed; install it with pip install 'paco[ray]', "
+    "Ray is not installed; install the extra with pip install -e '.[ray]' in the paco "
+    "checkout (or pip install 'ray[default]>=2.9'), "
     "or run the trials one by one with --local-serial"
 )
 
