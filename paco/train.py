@@ -258,9 +258,12 @@ def _newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
             return read_checkpoint(path)
         except PacoError as e:
             aside = path.with_name(path.name + ".corrupt")
-            path.rename(aside)
-            print(f"warning: {e}; moved it aside to {aside.name} and trying an older checkpoint",
-                  file=sys.stderr)
+            try:
+                path.rename(aside)
+                moved = f"; moved it aside to {aside.name}"
+            except OSError:
+                moved = ""
+            print(f"warning: {e}{moved}; trying an older checkpoint", file=sys.stderr)
     return None
 
 
