@@ -5,7 +5,7 @@ import io
 import tempfile
 from pathlib import Path
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from paco.cli import main
@@ -43,6 +43,7 @@ def assert_clean_failure(code: int, err: str, root: Path) -> None:
     value=st.one_of(negative, absurd, not_a_number),
 )
 def test_train_rejects_bad_numbers(tmp_path, flag, value):
+    assume(not (flag == "--seed" and value == "0"))  # seed 0 is a good number
     run_dir = Path(tempfile.mkdtemp(dir=tmp_path)) / "run"
     code, err = run(["train", flag, value, "--run-dir", str(run_dir), "--no-progress"])
     assert_clean_failure(code, err, tmp_path)
