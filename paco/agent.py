@@ -279,7 +279,7 @@ class MultiTaskSAC(nn.Module):
         actor_terms = alpha[:, None] * log_prob - torch.min(pq1, pq2)
         actor_loss_t = actor_terms.detach().mean(1)
         actor_extreme = ~(actor_loss_t.abs() <= self.cfg.extreme_loss_threshold)
-        extreme = extreme | actor_extreme
+        critic_extreme, extreme = extreme, extreme | actor_extreme
         keep_actor = ~extreme if self.masks_extremes else torch.ones_like(extreme)
         n_keep_actor = keep_actor.sum().clamp(min=1) * batch_size
         actor_loss = torch.where(keep_actor[:, None], actor_terms, 0).sum() / n_keep_actor
@@ -290,19 +290,21 @@ class MultiTaskSAC(nn.Module):
             self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
         (actor_loss + alpha_loss).backward()
-        # A masked task's gradient is zero, but Adam's momentum would still move its own
-        # parameters (its w and α); they are put back, so it really sits the update out.
-        own = [p for p in (self.composition, self.log_alpha)
+        # Where a task's own parameter got no gradient at all (its w when its critic loss was
+        # masked, and then its actor loss too; its α when either was), Adam's momentum would
+        # still move it. Those rows are put back, so the task really sits the update out.
+        own = [(p, rows) for p, rows in ((self.composition, critic_extreme),
+                                         (self.log_alpha, extreme))
                if isinstance(p, nn.Parameter) and self.masks_extremes]
-        before = [p.detach().clone() for p in own]
+        before = [p.detach().clone() for p, _ in own]
         if self.actor_opt is not None:
             self.actor_opt.step()
         self.alpha_opt.step()
         if self.composition_opt is not None:
             self.composition_opt.step()
         with torch.no_grad():
-            for p, old in zip(own, before, strict=True):
-                p.copy_(torch.where(extreme.view(-1, *[1] * (p.dim() - 1)), old, p))
+            for (p, rows), old in zip(own, before, strict=True):
+                p.copy_(torch.where(rows.view(-1, *[1] * (p.dim() - 1)), old, p))
 
         with torch.no_grad():
             src = [p for p in self.critic.parameters()]

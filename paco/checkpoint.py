@@ -82,17 +82,17 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     except OSError as e:
         raise PacoError(f"cannot read checkpoint {path}: {e.strerror}") from None
     if not raw.startswith(MAGIC):
-        raise PacoError(f"{path} is not a paco checkpoint (bad header)")
+        raise BrokenCheckpointError(f"{path} is not a paco checkpoint (bad header)")
     digest, _, body = raw[len(MAGIC):].partition(b"\n")
     if hashlib.sha256(body).hexdigest().encode() != digest:
-        raise PacoError(f"checkpoint {path} is corrupted or truncated (checksum mismatch)")
+        raise BrokenCheckpointError(f"checkpoint {path} is corrupted or truncated (checksum mismatch)")
     try:
         payload = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
-        raise PacoError(f"checkpoint {path} holds objects that are not plain data: "
+        raise BrokenCheckpointError(f"checkpoint {path} holds objects that are not plain data: "
                         f"{error_summary(e)}") from None
     if not isinstance(payload, dict) or not {"config", "tasks", "agent"} <= payload.keys():
-        raise PacoError(f"{path} holds no paco checkpoint (no config, tasks and agent)")
+        raise BrokenCheckpointError(f"{path} holds no paco checkpoint (no config, tasks and agent)")
     return payload
 
 
@@ -105,6 +105,11 @@ def error_summary(e: BaseException) -> str:
         return type(e).__name__
     text = f"{lines[0]} {lines[1]}" if lines[0].endswith(":") and len(lines) > 1 else lines[0]
     return text if len(text) <= 300 else text[:297] + "..."
+
+
+class BrokenCheckpointError(PacoError):
+    """A checkpoint file that was read but holds no valid checkpoint (as opposed to one that
+    could not be read at all): its header, checksum or contents are wrong."""
 
 
 def checkpoint_name(env_steps: int) -> str:

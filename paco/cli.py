@@ -200,10 +200,10 @@ def resumed_config(args: argparse.Namespace, saved):
     asked = train_config_from_args(args, base=None if args.preset else saved)
     old, new = flatten(to_dict(saved)), flatten(to_dict(asked))
     changed = [f"{k} (the run has {old.get(k)!r})" for k in new
-               if k != "total_steps" and new[k] != old.get(k)]
+               if new[k] != old.get(k) and not (k == "total_steps" and args.steps is not None)]
     if changed:
         raise PacoError("a resumed run keeps its config, and the options given change "
-                        f"{', '.join(changed)}; drop them (only --steps may change)")
+                        f"{', '.join(changed)}; drop them (only --steps may change its length)")
     return saved if args.steps is None else validate(replace(saved, total_steps=args.steps))
 
 

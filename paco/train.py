@@ -6,6 +6,7 @@ A run folder holds ``config.json`` (full config, versions, Meta-World settings, 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -29,6 +30,7 @@ from paco.buffer import TaskReplayBuffer
 from paco.checkpoint import (
     CONFIG_FILE,
     METRICS_FILE,
+    BrokenCheckpointError,
     atomic_write_bytes,
     atomic_write_json,
     checkpoint_name,
@@ -252,17 +254,18 @@ def checkpoint_payload(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str
 
 def _newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
     """The newest checkpoint that reads back. A broken one is renamed ``*.corrupt`` (kept, but
-    no longer counted among the newest checkpoints a run keeps)."""
+    no longer counted among the newest checkpoints a run keeps); one that could not be read
+    at all (permissions, I/O) is only skipped."""
     for path in reversed(run_checkpoints(run_dir)):
         try:
             return read_checkpoint(path)
         except PacoError as e:
-            aside = path.with_name(path.name + ".corrupt")
-            try:
-                path.rename(aside)
-                moved = f"; moved it aside to {aside.name}"
-            except OSError:
-                moved = ""
+            moved = ""
+            if isinstance(e, BrokenCheckpointError):
+                aside = path.with_name(path.name + ".corrupt")
+                with contextlib.suppress(OSError):
+                    path.rename(aside)
+                    moved = f"; moved it aside to {aside.name}"
             print(f"warning: {e}{moved}; trying an older checkpoint", file=sys.stderr)
     return None
 
@@ -423,6 +426,9 @@ def train(
             if env_steps // config.eval_every > (env_steps - num_tasks) // config.eval_every \
                     or vstep == total_vsteps:
                 clock.mark("other")
+                bad = first_non_finite({"agent": agent.state_dict()})
+                if bad:  # this update diverged: its actions must not reach MuJoCo
+                    raise diverged(f"{bad} is NaN or Inf")
                 success = evaluate(agent.eval_actions, eval_envs, config.eval_episodes,
                                    EVAL_SEED_OFFSET + config.seed * 7919 + vstep)
                 elapsed = time.time() - start

@@ -147,6 +147,19 @@ def test_masked_task_sits_the_update_out(variant):
     assert (agent.composition[[0, 2]] != w[[0, 2]]).all()
 
 
+def test_a_task_masked_for_its_actor_loss_only_keeps_its_critic_gradient_on_w():
+    agent = make_agent("maskout")
+    with torch.no_grad():
+        agent.log_alpha[1] = 15.0  # α ≈ 3e6: task 1's actor loss passes ε, its critic's does not
+    batch = {**make_batch(), "done": torch.ones(T, B)}  # targets are rewards, free of α
+    w, log_alpha = agent.composition.detach().clone(), agent.log_alpha.detach().clone()
+    stats = agent.update(batch)
+    assert stats["extreme"].tolist() == [False, True, False]
+    assert float(stats["critic_loss"][1]) < agent.cfg.extreme_loss_threshold
+    assert agent.log_alpha[1] == log_alpha[1]  # its α loss was masked
+    assert (agent.composition[1] != w[1]).all()  # its critic loss still trains its w
+
+
 def test_tasks_start_identical():
     """Identical groups (A.2.1) and rows of W that sum to 1: every task's θ is the same."""
     agent = make_agent("paco")

@@ -167,6 +167,7 @@ def test_resuming_a_finished_run_reports_its_final_evaluation(capsys, tmp_path, 
 @pytest.mark.parametrize(("extra", "needles"), [
     (["--seed", "5", "--variant", "mtsac"], ["keeps its config", "seed (the run has 0)",
                                              "agent.variant (the run has 'paco')"]),
+    (["--set", "total_steps=800"], ["total_steps (the run has 400)"]),
     (["--preset", "quick"], ["keeps its config", "env.tasks"]),
     (["--run-dir", "elsewhere"], ["drop --run-dir"]),
 ])
@@ -200,12 +201,15 @@ def test_resume_with_broken_metrics_is_one_line(capsys, tmp_path, smoke_run):
     assert_one_line_error(code, err, "not a readable metrics file")
 
 
-def test_a_failed_start_leaves_no_run_folder(capsys, tmp_path):
+def test_a_failed_start_leaves_no_run_folder(capsys, tmp_path, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on a CPU machine
     run = tmp_path / "run"
-    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--device", "tpu",
+    code, _, err = run_cli(capsys, "train", "--preset", "smoke", "--device", "cuda",
                            "--run-dir", str(run))
-    assert_one_line_error(code, err, "device")
-    assert not run.exists()
+    assert_one_line_error(code, err, "torch sees no CUDA GPU")
+    assert not run.exists()  # so the same command with --device cpu can run
     code, _, err = run_cli(capsys, "bench", "--size", "tiny", "--case", "layer", "--device", "tpu")
     assert_one_line_error(code, err, "--device must be auto, cpu or cuda")
 

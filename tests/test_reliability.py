@@ -171,12 +171,17 @@ def test_injected_explosion_stops_vanilla_with_a_clear_message(tmp_path):
     assert [read_checkpoint(p)["env_steps"] for p in kept] == [200]  # the last good one
 
 
-def test_nan_actions_stop_the_run_before_they_reach_the_simulator(tmp_path, capfd):
+@pytest.mark.parametrize(("at_step", "message"), [
+    (250, "the actor's actions are NaN"),  # found while exploring
+    (400, "agent.composition is NaN"),  # the update right before an evaluation
+])
+def test_nan_never_reaches_the_simulator(tmp_path, capfd, at_step, message):
     cfg = replace(preset("smoke"), total_steps=600)
     cfg = replace(cfg, agent=replace(cfg.agent, variant="vanilla"))
-    with pytest.raises(PacoError, match=r"diverged at \d+ env steps: the actor's actions .*"
+    with pytest.raises(PacoError, match=rf"diverged at \d+ env steps: .*{message}.*"
                                         r"last good checkpoint is .*step_000000000200"):
-        train(cfg, tmp_path / "run", progress=False, fault=FaultInjection("reach-v3", 250, 1e38))
+        train(cfg, tmp_path / "run", progress=False,
+              fault=FaultInjection("reach-v3", at_step, 1e38))
     assert "unstable" not in capfd.readouterr().err  # MuJoCo's warning about NaN controls
 
 
