@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,32 @@ class TwinCritic(nn.Module):
         return self.q1(x, w).squeeze(-1), self.q2(x, w).squeeze(-1)
 
 
+def flush_subnormals() -> bool:
+    """Make this thread's CPU arithmetic treat subnormal floats as zero (x86 FTZ and DAZ).
+
+    As a run trains, Adam's moments of parameters with tiny or no gradients decay into the
+    subnormal range (below 1.2e-38), and each operation on such a value costs tens to
+    hundreds of cycles on x86: a trained quick-size agent's update ran 35 % slower than a
+    fresh one's. Flushing them to zero changes results only in those last bits, and runs
+    still repeat exactly from a seed. The flags belong to a thread: NumPy (`NumpyActor`) and
+    MuJoCo, which run in the calling thread, flush too, and threads started later, such as
+    torch's intra-op workers, inherit them. That is why this runs when `paco.agent` is first
+    imported, before torch's worker threads exist. Returns whether torch's workers flush
+    too (False where they were started before, by torch work done ahead of importing paco).
+    """
+    if not torch.set_flush_denormal(True):  # a CPU without FTZ/DAZ: nothing to do
+        return True
+    # 1.5e-39 from its bits (a float literal would already be flushed as it is converted),
+    # on enough elements that torch splits the multiplication over its worker threads
+    subnormal = torch.full((1 << 17,), 1 << 20, dtype=torch.int32).view(torch.float32)
+    return not bool((subnormal * 1.0).any())
+
+
+if not flush_subnormals():
+    warnings.warn("torch's CPU worker threads were started before paco was imported, so they keep "
+                  "slow subnormal arithmetic; import paco before running torch work", stacklevel=2)
+
+
 @contextlib.contextmanager
 def _one_thread() -> Iterator[None]:
     """torch's CPU ops on one thread inside the block."""
@@ -130,6 +157,7 @@ class MultiTaskSAC(nn.Module):
 
     def __init__(self, cfg: AgentConfig, num_tasks: int, obs_dim: int, action_dim: int) -> None:
         super().__init__()
+        flush_subnormals()  # also in a thread other than the one that imported paco
         self.cfg = cfg
         self.num_tasks = num_tasks
         self.target_entropy = -float(action_dim)

@@ -27,13 +27,15 @@ cancels out.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import os
 import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,7 +49,7 @@ if TYPE_CHECKING:
     from paco.config import TrainConfig
     from paco.nn import CompositionalMLP
 
-CASES = ("layer", "update", "collect", "train")
+CASES = ("layer", "update", "collect", "train", "trained")
 SIZES = {"paper": "paper", "quick": "quick", "tiny": "smoke"}
 """Bench size -> the training preset whose tasks, widths, K and batch it uses."""
 TARGETS: dict[str, dict[str, tuple[str, float]]] = {
@@ -55,6 +57,7 @@ TARGETS: dict[str, dict[str, tuple[str, float]]] = {
     "update": {"ratio": ("<=", 1.2)},
     "collect": {"ratio": (">=", 0.85)},
     "train": {},
+    "trained": {"ratio": ("<=", 1.05)},
 }
 TRAIN_STEPS = {"paper": (50, 100), "quick": (200, 300), "tiny": (10, 20)}
 """Per size: (exploration, learning) vector steps of each short ``train`` run."""
@@ -84,6 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch.compile the networks of both sides (layer and update cases)")
     parser.add_argument("--cuda-graph", action="store_true",
                         help="update case: replay both updates as captured CUDA graphs (CUDA)")
+    parser.add_argument("--checkpoint", type=Path,
+                        help="trained case: a run folder or checkpoint whose agent to time "
+                             "(default: a fresh agent aged as training ages it)")
     parser.add_argument("--vector-strategy", choices=["sync", "async"],
                         help="collect and train: sync or async vector envs (default: preset's)")
 
@@ -410,11 +416,8 @@ def _bench_collect(args: argparse.Namespace, device: torch.device) -> dict[str, 
 
 # ----------------------------------------------------------------------------- train
 
-PHASES = ("act", "env", "store", "sample", "update", "eval", "other")
-
-
 def _bench_train(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
-    from paco.train import train
+    from paco.train import PHASES, train
 
     base = _config(args.size, args.vector_strategy)
     tasks = _num_tasks(base)
@@ -496,6 +499,137 @@ def _projected_hours(base: TrainConfig, runs: list[dict[str, Any]], explore: int
     return (total * every + learn_total * learning + eval_steps * eval_step) / 3600
 
 
+# ----------------------------------------------------------------------------- trained
+
+DEAD_UNIT_SHARE = 0.15
+"""Share of hidden units `age_like_training` kills in each hidden layer."""
+
+
+@contextlib.contextmanager
+def subnormals_kept() -> Iterator[None]:
+    """This thread's arithmetic keeps subnormal floats inside the block (paco flushes them
+    everywhere else, see `paco.agent.flush_subnormals`)."""
+    import torch
+
+    torch.set_flush_denormal(False)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(True)
+
+
+@subnormals_kept()
+def subnormal_count(agent: MultiTaskSAC) -> tuple[int, int]:
+    """(subnormal, all) float values among the agent's tensors and its Adam states."""
+    import torch
+
+    tensors = list(agent.state_dict().values())
+    for opt in agent.optimizers().values():
+        tensors += [v for state in opt.state.values() for v in state.values()]
+    floats = [t for t in tensors if isinstance(t, torch.Tensor) and t.is_floating_point()]
+    tiny = torch.finfo(torch.float32).tiny
+    subnormal = sum(int(((t != 0) & (t.abs() < tiny)).sum()) for t in floats)
+    return subnormal, sum(t.numel() for t in floats)
+
+
+@subnormals_kept()
+def age_like_training(agent: MultiTaskSAC, batch: dict[str, Tensor], seed: int = 0) -> None:
+    """Give a fresh agent the subnormal-rich state that a long run builds up, in its own way.
+
+    In training, hidden ReLU units die (never active again): every weight and bias feeding
+    them gets zero gradient from then on, and Adam multiplies their second moments by β2
+    (0.999) every update, so after tens of thousands of updates those moments sit in the
+    subnormal range, where they stay for about 16,000 more updates (their first moments
+    passed through it, by β1, long before). This runs real updates, kills
+    `DEAD_UNIT_SHARE` of each hidden layer's units (a very negative bias), runs one more
+    update so that their gradients are zero, and then ages the moments that got no gradient
+    as that many further updates would: v by β2^n into the subnormal range, m to zero.
+    """
+    import torch
+
+    from paco.nn import CompositionalLinear
+
+    for _ in range(3):
+        agent.update(batch)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for net in (agent.actor.net, agent.critic.q1, agent.critic.q2):
+            for layer in [m for m in net.modules() if isinstance(m, CompositionalLinear)][:-1]:
+                dead = torch.rand(layer.out_features, generator=g) < DEAD_UNIT_SHARE
+                layer.bias[:, dead] = -1e6
+    agent.update(batch)
+    tiny = torch.finfo(torch.float32).tiny
+    with torch.no_grad():
+        for opt in agent.optimizers().values():
+            for p, state in opt.state.items():
+                if "exp_avg_sq" not in state or p.grad is None:
+                    continue
+                v = state["exp_avg_sq"]
+                idle = (p.grad == 0) & (v != 0)
+                # as many updates of ×β2 as take each moment just below the smallest normal
+                updates = torch.log(v.double() / tiny * 2).div(-math.log(0.999)).ceil().clamp(min=0)
+                aged = v.double() * torch.full_like(updates, 0.999, dtype=torch.float64) ** updates
+                v.copy_(torch.where(idle, aged.float(), v))
+                state["exp_avg"].masked_fill_(idle, 0.0)
+
+
+def _bench_trained(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+    import copy
+
+    import torch
+
+    from paco.agent import MultiTaskSAC
+    from paco.envs import ACTION_DIM, OBS_DIM
+    from paco.errors import PacoError
+    from paco.policy import agent_from_checkpoint, load_checkpoint
+
+    if device.type != "cpu":
+        raise PacoError("the trained case measures CPU subnormal arithmetic; use --device cpu")
+    if args.checkpoint is not None:
+        ckpt, file = load_checkpoint(args.checkpoint)
+        trained = agent_from_checkpoint(ckpt, file)
+        source = str(file)
+    else:
+        trained = make_agent(_config(args.size), "paco", device)
+        source = f"a fresh {args.size} agent aged by age_like_training"
+    t = trained.num_tasks
+    per_task = max(1, trained.cfg.batch_size // t)
+    batches = [random_batch(t, per_task, device, seed) for seed in range(4)]
+    torch.manual_seed(0)
+    fresh = MultiTaskSAC(trained.cfg, t, OBS_DIM, ACTION_DIM)
+    if args.checkpoint is None:
+        age_like_training(trained, batches[0])
+    count = subnormal_count(trained)
+    agents = {"trained": trained, "fresh": fresh}
+    agents |= {f"{name}_no_flush": copy.deepcopy(a) for name, a in agents.items()}
+
+    def side(agent: MultiTaskSAC, flush: bool) -> Callable[[], object]:
+        update = _cycling(agent.update, batches)
+
+        if flush:
+            return update
+
+        def call() -> object:
+            with subnormals_kept():
+                return update()
+        return call
+
+    sides = {name: side(a, not name.endswith("_no_flush")) for name, a in agents.items()}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the flush flags of this thread then govern every op
+    try:
+        out = _timed(args, device, sides, {"ratio": ("trained", "fresh"),
+                                           "ratio_no_flush": ("trained_no_flush", "fresh_no_flush")})
+    finally:
+        torch.set_num_threads(threads)
+    return out | {"trained_agent": source, "update_threads": 1,
+                  "subnormal_values": {"trained": count[0], "all": count[1],
+                                       "after_no_flush_updates": subnormal_count(
+                                           agents["trained_no_flush"])[0]},
+                  "shape": {"tasks": t, "per_task_batch": per_task,
+                            "hidden": list(trained.cfg.hidden), "K": trained.cfg.num_groups}}
+
+
 # ----------------------------------------------------------------------------- report
 
 
@@ -519,6 +653,7 @@ _CASE_FUNCTIONS: dict[str, Callable[[argparse.Namespace, Any], dict[str, Any]]] 
     "update": _bench_update,
     "collect": _bench_collect,
     "train": _bench_train,
+    "trained": _bench_trained,
 }
 
 
@@ -547,7 +682,7 @@ def format_table(results: list[dict[str, Any]]) -> str:
     lines = [f"{'case':<8} {'size':<6} {'side':<18} {'wall ms':>9} {'cpu ms':>9}  ratios"]
     for r in results:
         ratios = []
-        for key in ("ratio", "ratio_per_sample", "ratio_mtsac"):
+        for key in ("ratio", "ratio_per_sample", "ratio_mtsac", "ratio_no_flush"):
             if key not in r:
                 continue
             text = f"{key}={r[key]:.3f}"

@@ -12,6 +12,7 @@ import io
 import json
 import platform
 import random
+import resource
 import shutil
 import signal
 import sys
@@ -56,6 +57,8 @@ from paco.evaluate import evaluate
 from paco.policy import agent_from_checkpoint
 
 KEEP_CHECKPOINTS = 3
+PHASES = ("act", "env", "store", "sample", "update", "eval", "other")
+"""The phases of the training loop that `PhaseClock` times."""
 EVAL_SEED_OFFSET = 1_000_003
 
 
@@ -295,7 +298,7 @@ def train(
     """Train (or resume) a run and return its final per-task evaluation.
 
     ``timings``, if given, receives the wall seconds spent in each phase of the loop (see
-    `PhaseClock`); left out, the loop is not instrumented.
+    `PhaseClock`, which then synchronises a GPU at each phase).
 
     On resume, ``config`` may be None (use the run's saved config) or the saved config with
     a larger ``total_steps``, to train a finished run further.
@@ -391,7 +394,8 @@ def train(
         for old in run_checkpoints(run_dir)[:-KEEP_CHECKPOINTS]:
             old.unlink(missing_ok=True)
 
-    clock = PhaseClock(timings, device)
+    clock = PhaseClock(sync=timings is not None and device.type == "cuda")
+    interval = _IntervalClock(clock, env_steps)
     with _StopFlag() as stop, one_blas_thread():
         while vstep < total_vsteps and stop.signum is None:
             if (vstep + 1) % config.env.episode_length == 0:
@@ -434,7 +438,7 @@ def train(
                 elapsed = time.time() - start
                 row = stats.row(env_steps, updates, tasks, success, agent,
                                 (env_steps - timer_steps) / max(elapsed, 1e-9))
-                metrics.append(row)
+                metrics.append(row | interval.row(env_steps))
                 _log_extremes(run_dir, row, tasks, config.agent.variant)
                 checkpoint()
                 result.success = success
@@ -448,6 +452,8 @@ def train(
     bar.close()
     envs.close()
     eval_envs.close()
+    if timings is not None:
+        timings.update(clock.totals)
     result.env_steps = env_steps
     result.agent = agent
     result.wall_time = time.time() - start
@@ -455,25 +461,45 @@ def train(
 
 
 class PhaseClock:
-    """Adds the wall time since the previous mark to ``timings[name]``; a no-op without a dict.
+    """Adds the wall time since the previous mark to ``totals[name]``.
 
-    On CUDA it synchronises at each mark, so queued kernels count in the phase that queued
-    them; that costs speed, which is why it only runs when timings are asked for.
+    Every run keeps it (a clock read per phase costs well under 1 % of a step), so that
+    ``metrics.csv`` shows where each interval's time went. On CUDA, kernels are queued, so a
+    phase's time may show in a later one, unless ``sync`` (what ``paco bench`` asks for)
+    synchronises at each mark, which costs speed.
     """
 
-    def __init__(self, timings: dict[str, float] | None, device: torch.device) -> None:
-        self.timings = timings
-        self.sync = timings is not None and device.type == "cuda"
+    def __init__(self, sync: bool = False) -> None:
+        self.totals: dict[str, float] = dict.fromkeys(PHASES, 0.0)
+        self.sync = sync
         self.last = time.perf_counter()
 
     def mark(self, name: str) -> None:
-        if self.timings is None:
-            return
         if self.sync:
             torch.cuda.synchronize()
         now = time.perf_counter()
-        self.timings[name] = self.timings.get(name, 0.0) + now - self.last
+        self.totals[name] += now - self.last
         self.last = now
+
+
+class _IntervalClock:
+    """What ``metrics.csv`` says of the interval since the previous evaluation: env steps/s
+    over its training, the seconds of each training phase (evaluations and checkpoints left
+    out), and the process's peak memory, so that a run which slows down shows where and when."""
+
+    def __init__(self, clock: PhaseClock, env_steps: int) -> None:
+        self.clock = clock
+        self.env_steps = env_steps
+        self.totals = dict(clock.totals)
+
+    def row(self, env_steps: int) -> dict[str, Any]:
+        spent = {p: self.clock.totals[p] - self.totals[p] for p in PHASES if p != "eval"}
+        row: dict[str, Any] = {"interval_steps_per_s": round(
+            (env_steps - self.env_steps) / max(sum(spent.values()), 1e-9), 2)}
+        row |= {f"seconds_{p}": round(v, 3) for p, v in spent.items()}
+        row["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        self.env_steps, self.totals = env_steps, dict(self.clock.totals)
+        return row
 
 
 def _log_extremes(run_dir: Path, row: dict[str, Any], tasks: list[str], variant: str) -> None:

@@ -157,23 +157,25 @@ def test_graphed_update_wrapper_without_capture_equals_update():
 def test_tiny_bench_runs_through_the_cli_and_reports_its_fields(capsys):
     assert main(["bench", "--size", "tiny", "--json"]) == 0
     results = json.loads(capsys.readouterr().out)
-    assert [r["case"] for r in results] == ["layer", "update", "collect", "train"]
+    assert [r["case"] for r in results] == ["layer", "update", "collect", "train", "trained"]
     sides = {"layer": {"grouped", "plain", "per_sample"}, "update": {"paco", "mtsac"},
              "collect": {"trainer", "trainer_mtsac", "raw"},
-             "train": {"trainer_per_vstep", "raw_per_vstep"}}
+             "train": {"trainer_per_vstep", "raw_per_vstep"},
+             "trained": {"trained", "fresh", "trained_no_flush", "fresh_no_flush"}}
     for r in results:
         assert r["size"] == "tiny" and r["device"] == "cpu"
         assert set(r["median_ms"]) == sides[r["case"]]
         assert all(v > 0 for v in r["median_ms"].values())
         assert r["ratio"] > 0 and isinstance(r["met"], dict)
         assert {"targets", "threads", "repeats", "load_avg_1min", "ratio_definition"} <= set(r)
-    layer, update, collect, train = results
+    layer, update, collect, train, trained = results
     assert layer["ratio_per_sample"] > 0 and layer["cpu_ratio"] > 0
     assert set(layer["met"]) == {"ratio", "ratio_per_sample"}
     assert update["cpu_ratio"] > 0 and collect["cpu_ratio"] > 0 and collect["ratio_mtsac"] > 0
     assert set(train["share"]) == {"act", "env", "store", "sample", "update", "eval", "other"}
     assert sum(train["share"].values()) == pytest.approx(1.0)
     assert train["env_steps_per_s"] > 0 and train["projected_full_run_hours"] > 0
+    assert trained["ratio_no_flush"] > 0 and trained["subnormal_values"]["trained"] > 0
 
 
 def test_bench_table_and_bad_flags(capsys):
