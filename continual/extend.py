@@ -223,6 +223,7 @@ def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episode
             "updates": growth.updates,
             "best": growth.score.as_dict(),
             "diverged_at": growth.diverged_at,
+            **growth.stats,
         }
     return record
 
@@ -262,9 +263,10 @@ def _learn_stage(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], tas
                                     config.exploration_steps, opts.seed * 7919 + index))
         return learners[-1]
 
+    label = f"[{index + 1}/{count}] {short_name(task)}"
     bar = tqdm(total=budget, unit="step", unit_scale=True, dynamic_ncols=True,
-               disable=not opts.progress, file=sys.stderr, mininterval=1.0,
-               desc=f"[{index + 1}/{count}] {short_name(task)}")
+               disable=not opts.progress, file=sys.stderr, mininterval=1.0, desc=label)
+    bar.desc = label  # a disabled bar drops it; the phase lines are prefixed with it
     try:
         outcome = learn_task(agent, tasks, replace(opts, seed=opts.seed + index), scorer,
                              make_learner, bar)

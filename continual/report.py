@@ -76,6 +76,17 @@ def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.2f}"
 
 
+def _updates_line(part: dict[str, Any]) -> str:
+    """A phase's updates, masked updates and critic loss from start to end."""
+    return (f"{part['updates']} updates, {part['masked_updates']} masked as extreme; critic loss "
+            f"{_num(part['critic_loss_start'])} -> {_num(part['critic_loss_end'])} "
+            f"(means of its first and last updates)")
+
+
+def _num(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.4g}"
+
+
 def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
     """The lines of the report for one stage."""
     decision = {
@@ -86,16 +97,24 @@ def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
     found = stage["search"]
     chosen = next(c["name"] for c in found["candidates"] if c["chosen"])
     old = stage["old_tasks"]
-    lines = [
-        f"stage {index}/{count}: {stage['task']}",
+    lines = [f"stage {index}/{count}: {stage['task']}"]
+    for name, part in (("search", stage["search"]), ("growth", stage["growth"])):
+        if part and part.get("updates") and part.get("masked_updates") == part["updates"]:
+            lines.append(f"  WARNING:      all {part['updates']} updates of the {name} were masked as "
+                         "extreme (non-finite loss): the new task learned nothing there")
+    lines += [
         f"  decision:     {decision}",
         f"  search:       {found['strategy']}, best success {found['best']['success']:.2f} "
         f"(threshold {stage['threshold']:.2f}) after {found['steps']} steps; "
         f"best candidate: {chosen}",
     ]
+    if found.get("updates"):
+        lines.append(f"  search SAC:   {_updates_line(found)}")
     if stage["growth"]:
         g = stage["growth"]
         lines.append(f"  growth:       {g['steps']} SAC steps, best success {g['best']['success']:.2f}")
+        if g.get("updates"):
+            lines.append(f"  growth SAC:   {_updates_line(g)}")
     lines += [
         f"  new task:     success {stage['success']:.2f} as `paco eval` measures it "
         f"({stage['episodes']} episodes, not the ones the search scored)",

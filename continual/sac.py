@@ -3,29 +3,49 @@
 The view is a `MultiTaskSAC` with T = 1 whose actor and critic are the modules being trained
 (frozen or grown ones), whose W is the single row w_new, and whose temperature is the new
 task's. Its optimisers cover only the tensors that require grad.
+
+The extreme-loss rule in a stage: masking a task (A.2.4) exists to keep one task's exploding
+loss out of the parameters that the other tasks share. In a stage, every tensor that learns
+(w_new, the new task's critic, the new groups) belongs to the new task alone, and the old
+groups are frozen, so there is nothing to protect, and no healthy task to reset w_new from.
+What a stage does meet is an honest large TD error: its critic starts from the old tasks'
+values, and on a trained base its loss starts far above ε (5,800-7,700 against ε = 3,000 on
+a quick base). Masking it would stop the only learning there is, on every update. So a stage
+runs with ε = ∞: only a NaN or infinite loss is masked, and a diverged stage is caught at its
+next evaluation.
 """
 
 from __future__ import annotations
 
 import copy
+import math
+import sys
+from collections import deque
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from paco.agent import Actor, MultiTaskSAC, TwinCritic, one_blas_thread
+from paco.agent import MASKED_STREAK_WARNING, Actor, MultiTaskSAC, TwinCritic, one_blas_thread
 from paco.buffer import TaskReplayBuffer
 from paco.config import AgentConfig, EnvConfig
 from paco.envs import ACTION_DIM, OBS_DIM, make_vector_env, true_next_obs
+
+STAGE_EXTREME_LOSS = math.inf
+"""ε in a stage's one-task view: only non-finite losses are masked (see the module doc)."""
+LOSS_WINDOW = 100
+"""Updates averaged for a phase's critic loss at its start and at its end."""
 
 
 def task_view(cfg: AgentConfig, actor: Actor, critic: TwinCritic, w: Tensor,
               log_alpha: float) -> MultiTaskSAC:
     """A one-task agent over ``actor`` and ``critic`` that starts at w (K,)."""
-    view = MultiTaskSAC(replace(cfg, num_groups=w.numel()), 1, OBS_DIM, ACTION_DIM)
+    view_cfg = replace(cfg, num_groups=w.numel(), extreme_loss_threshold=STAGE_EXTREME_LOSS)
+    view = MultiTaskSAC(view_cfg, 1, OBS_DIM, ACTION_DIM)
     view.actor = actor
     view.critic = critic
     view.critic_target = copy.deepcopy(critic).requires_grad_(False)
@@ -36,16 +56,55 @@ def task_view(cfg: AgentConfig, actor: Actor, critic: TwinCritic, w: Tensor,
     return view
 
 
+@dataclass
+class UpdateLog:
+    """What one phase's updates did: how many, how many were masked, the longest masked run,
+    and the critic loss over its first and last `LOSS_WINDOW` updates."""
+
+    task: str
+    updates: int = 0
+    masked: int = 0
+    longest_masked_run: int = 0
+    masked_run: int = 0
+    first_losses: list[float] = field(default_factory=list)
+    last_losses: deque[float] = field(default_factory=lambda: deque(maxlen=LOSS_WINDOW))
+
+    def add(self, stats: dict[str, Tensor]) -> None:
+        loss, masked = float(stats["critic_loss"][0]), bool(stats["extreme"][0])
+        self.updates += 1
+        self.masked += masked
+        self.masked_run = self.masked_run + 1 if masked else 0
+        self.longest_masked_run = max(self.longest_masked_run, self.masked_run)
+        if self.masked_run == MASKED_STREAK_WARNING:
+            tqdm.write(f"warning: {self.task}: {self.masked_run} consecutive updates masked as "
+                       "extreme (its loss is not finite): it is not learning", file=sys.stderr)
+        if len(self.first_losses) < LOSS_WINDOW:
+            self.first_losses.append(loss)
+        self.last_losses.append(loss)
+
+    def summary(self) -> dict[str, Any]:
+        """The counts and losses that extension.json records for the phase."""
+        def mean(losses: list[float] | deque[float]) -> float | None:
+            return float(np.mean(losses)) if losses else None
+
+        return {"updates": self.updates, "masked_updates": self.masked,
+                "longest_masked_run": self.longest_masked_run,
+                "critic_loss_start": mean(self.first_losses),
+                "critic_loss_end": mean(self.last_losses)}
+
+
 class TaskLearner:
     """The new task's training env and replay buffer; each `step` acts, stores and updates.
 
     Actions come from the view's own stochastic policy from the first step (no random
     exploration, which would throw away the starting point); updates begin once the buffer
-    holds ``warmup`` transitions. One update per env step, as in ``paco train``.
+    holds ``warmup`` transitions. One update per env step, as in ``paco train``. Each `run`
+    keeps an `UpdateLog` of its updates in ``log``.
     """
 
     def __init__(self, task: str, env: EnvConfig, env_seed: int, capacity: int, batch: int,
                  warmup: int, reset_seed: int) -> None:
+        self.task = task
         self.envs = make_vector_env([task], env, env_seed)
         self.buffer = TaskReplayBuffer(1, capacity, OBS_DIM, ACTION_DIM)
         self.obs, _ = self.envs.reset(seed=[reset_seed])
@@ -54,6 +113,7 @@ class TaskLearner:
         self.batch = batch
         self.warmup = max(1, warmup)
         self.updates = 0
+        self.log = UpdateLog(task)
 
     def step(self, view: MultiTaskSAC) -> None:
         action = view.explore(self.obs, self.rng)
@@ -62,13 +122,14 @@ class TaskLearner:
                         next_obs=true_next_obs(next_obs, info), done=terminated)
         self.obs = next_obs
         if self.buffer.size >= self.warmup:
-            view.update(self.buffer.sample(self.batch))
+            self.log.add(view.update(self.buffer.sample(self.batch)))
             self.updates += 1
 
     def run(self, view: MultiTaskSAC, steps: int, eval_every: int,
             evaluate: Callable[[int], bool], bar: tqdm) -> int:
         """Up to ``steps`` env steps; ``evaluate(step)`` runs every ``eval_every`` steps and at
         the end, and stops the run by returning True. Returns the steps taken."""
+        self.log = UpdateLog(self.task)
         with one_blas_thread():
             for step in range(1, steps + 1):
                 self.step(view)
@@ -84,4 +145,3 @@ class TaskLearner:
 def snapshot(module: nn.Module) -> dict[str, Tensor]:
     """A detached copy of a module's state (to restore the best point later)."""
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
-

@@ -19,6 +19,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from continual.options import ExtendOptions
+from continual.progress import evaluation, masked_note, phase
 from continual.sac import TaskLearner, task_view
 from continual.scoring import Score, Scorer, best_index, curve_point, reaches
 from paco.agent import Actor, MultiTaskSAC, TwinCritic
@@ -74,15 +75,21 @@ def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: S
                     for i, (n, s, w) in enumerate(zip(names, scores, ws, strict=True))],
         curve=[curve_point(0, scores[best], ws[best])],
     )
-    bar.set_postfix_str(f"candidates success={result.score.success:.2f}")
+    phase(bar, f"candidates scored: best is {names[best]}, success {result.score.success:.2f}, "
+               f"return {result.score.ret:.1f}")
     if reaches(result.score.success, opts.threshold) or opts.search_steps == 0:
         return result
+    phase(bar, f"{opts.search} search started ({opts.search_steps} env steps at most)")
     if opts.search == "gradient":
         _gradient(agent, result, opts, scorer, make_learner(), bar)
     else:
         _cmaes(agent, result, opts, scorer, bar)
     assert not any(p.requires_grad for p in actor.parameters()), "Φ was unfrozen"
+    phase(bar, f"search finished after {result.steps} env steps: best success "
+               f"{result.score.success:.2f}, return {result.score.ret:.1f}"
+               + masked_note(result.stats))
     return result
+
 
 
 def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, scorer: Scorer,
@@ -99,12 +106,14 @@ def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, sc
         score = scorer(result.actor, w[None])[0]
         result.curve.append(curve_point(step, score, w))
         result.improve(w, score)
-        bar.set_postfix_str(f"search success={score.success:.2f} best={result.score.success:.2f}")
+        evaluation(bar, f"search step {step}: success {score.success:.2f}, "
+                        f"best {result.score.success:.2f}")
         return reaches(score.success, opts.threshold)
 
     result.steps = learner.run(view, opts.search_steps, opts.eval_every, evaluate, bar)
     result.updates = learner.updates
     result.learner = learner
+    result.stats = learner.log.summary()
     if result.diverged_at is None:
         result.critic = critic
         result.log_alpha = float(view.log_alpha.detach()[0])
@@ -144,7 +153,7 @@ def _cmaes(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, score
         result.curve.append(curve_point(result.steps, scores[best], ws[best]))
         result.improve(ws[best], scores[best])
         bar.update(scorer.env_steps - before)
-        bar.set_postfix_str(f"cmaes success={scores[best].success:.2f} "
-                            f"best={result.score.success:.2f}")
+        evaluation(bar, f"cmaes generation {result.stats['generations']} ({result.steps} steps): "
+                        f"success {scores[best].success:.2f}, best {result.score.success:.2f}")
         if reaches(result.score.success, opts.threshold):
             break

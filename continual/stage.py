@@ -12,7 +12,7 @@ Decisions:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from continual.growth import freeze_old_groups, grow, old_groups_equal, with_old_groups
 from continual.options import ExtendOptions
+from continual.progress import evaluation, masked_note, phase
 from continual.sac import TaskLearner, snapshot, task_view
 from continual.scoring import Score, Scorer, curve_point, reaches
 from continual.search import SearchResult, search
@@ -38,6 +39,8 @@ class GrowthResult:
     steps: int
     updates: int
     diverged_at: int | None = None
+    stats: dict[str, Any] = field(default_factory=dict)
+    """The growth's `UpdateLog` summary: updates, masked updates, critic loss at start and end."""
 
 
 @dataclass
@@ -98,7 +101,8 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
 
     start = scorer(view.actor, view.composition.detach())[0]
     out = GrowthResult(view, start, [curve_point(found.steps, start, w)], 0, 0)
-    bar.set_postfix_str(f"growth success={start.success:.2f}")
+    phase(bar, f"growth started: K {k} -> {k + groups}, success {start.success:.2f} at the start; "
+               f"SAC on the new groups for {opts.grow_steps} env steps")
     best_state = snapshot(view)
 
     def evaluate(step: int) -> bool:
@@ -111,7 +115,8 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
         out.curve.append(curve_point(found.steps + step, score, w_now))
         if score > out.score:
             out.score, best_state = score, snapshot(view)
-        bar.set_postfix_str(f"growth success={score.success:.2f} best={out.score.success:.2f}")
+        evaluation(bar, f"growth step {step}: success {score.success:.2f}, "
+                        f"best {out.score.success:.2f}")
         return False
 
     if opts.grow_steps:
@@ -119,7 +124,10 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
         updates_before = learner.updates
         out.steps = learner.run(view, opts.grow_steps, opts.eval_every, evaluate, bar)
         out.updates = learner.updates - updates_before
+        out.stats = learner.log.summary()
     view.load_state_dict(best_state)
+    phase(bar, f"growth finished after {out.steps} env steps: best success {out.score.success:.2f}"
+               + masked_note(out.stats))
     return out
 
 

@@ -30,6 +30,9 @@ from paco.config import AgentConfig
 from paco.nn import CompositionalMLP, OneHotMLP
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+MASKED_STREAK_WARNING = 1000
+"""Consecutive masked updates of a task after which `paco train` and `paco extend` warn that
+it is not learning."""
 SMALL_WORK = 1 << 25
 """Multiply-adds per layer (samples × widest layer²) up to which `MultiTaskSAC.act` and
 `MultiTaskSAC.update` run their CPU ops on one thread: such ops are too small to gain from
@@ -177,6 +180,11 @@ class MultiTaskSAC(nn.Module):
             self.composition = nn.Parameter(noise - noise.mean(1, keepdim=True) + 1 / cfg.num_groups)
         self.log_alpha = nn.Parameter(torch.full((num_tasks,), math.log(cfg.init_alpha)))
         self.register_buffer("extreme_counts", torch.zeros(num_tasks, dtype=torch.long))
+        # Consecutive extreme updates per task, and the longest run since it was last read:
+        # a task masked on every update learns nothing, and the trainers report it.
+        zeros = torch.zeros(num_tasks, dtype=torch.long)
+        self.register_buffer("extreme_streak", zeros, persistent=False)
+        self.register_buffer("longest_extreme_streak", zeros.clone(), persistent=False)
         self.make_optimizers()
         self.numpy_actor = NumpyActor(self)
 
@@ -187,6 +195,13 @@ class MultiTaskSAC(nn.Module):
     @property
     def resets_extremes(self) -> bool:
         return self.cfg.variant == "paco"
+
+    def is_extreme(self, loss_per_task: Tensor) -> Tensor:
+        """The extreme-loss test (A.2.4), per task: the loss passes ε, or is not finite.
+
+        With ε = ∞ (``paco extend``'s one-task stages) only NaN and infinite losses are.
+        """
+        return ~torch.isfinite(loss_per_task) | (loss_per_task > self.cfg.extreme_loss_threshold)
 
     def make_optimizers(self) -> None:
         """(Re)build the Adam optimisers over the parameters that currently require grad."""
@@ -285,7 +300,7 @@ class MultiTaskSAC(nn.Module):
         if loss_scale is not None:
             err1, err2 = err1 * loss_scale[:, None].sqrt(), err2 * loss_scale[:, None].sqrt()
         critic_loss_t = (err1.pow(2) + err2.pow(2)).detach().mean(1)
-        extreme = ~(critic_loss_t <= self.cfg.extreme_loss_threshold)  # NaN counts as extreme
+        extreme = self.is_extreme(critic_loss_t)
         keep = ~extreme if self.masks_extremes else torch.ones_like(extreme)
         n_keep = keep.sum().clamp(min=1) * batch_size
         # Masking the per-sample errors (not the task losses) keeps an exploded task's
@@ -306,7 +321,7 @@ class MultiTaskSAC(nn.Module):
             pq1, pq2 = self.critic(obs, new_action, w.detach())
         actor_terms = alpha[:, None] * log_prob - torch.min(pq1, pq2)
         actor_loss_t = actor_terms.detach().mean(1)
-        actor_extreme = ~(actor_loss_t.abs() <= self.cfg.extreme_loss_threshold)
+        actor_extreme = self.is_extreme(actor_loss_t.abs())
         critic_extreme, extreme = extreme, extreme | actor_extreme
         keep_actor = ~extreme if self.masks_extremes else torch.ones_like(extreme)
         n_keep_actor = keep_actor.sum().clamp(min=1) * batch_size
@@ -339,6 +354,9 @@ class MultiTaskSAC(nn.Module):
             dst = [p for p in self.critic_target.parameters()]
             torch._foreach_lerp_(dst, src, self.cfg.tau)
             self.extreme_counts += extreme.long()
+            self.extreme_streak.add_(1).mul_(extreme)
+            torch.maximum(self.longest_extreme_streak, self.extreme_streak,
+                           out=self.longest_extreme_streak)
         if self.resets_extremes:
             self.reset_extreme_tasks(extreme)
         return {

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from paco.agent import MultiTaskSAC, one_blas_thread
+from paco.agent import MASKED_STREAK_WARNING, MultiTaskSAC, one_blas_thread
 from paco.buffer import TaskReplayBuffer
 from paco.checkpoint import (
     CONFIG_FILE,
@@ -503,13 +503,20 @@ class _IntervalClock:
 
 
 def _log_extremes(run_dir: Path, row: dict[str, Any], tasks: list[str], variant: str) -> None:
-    """Say which tasks' losses passed ε since the last evaluation, on stderr and in events.log."""
+    """Say which tasks' losses passed ε since the last evaluation, and which were masked on
+    `MASKED_STREAK_WARNING` or more updates in a row, on stderr and in events.log."""
     action = {"paco": "masked, w reset", "maskout": "masked"}.get(variant, "not masked")
     lines = [
         f"env step {row['env_steps']}: {task} loss exceeded the extreme-loss threshold in "
         f"{row[f'extreme_{task}']} updates since the last evaluation ({action})"
         for task in tasks if row[f"extreme_{task}"]
     ]
+    if variant in ("paco", "maskout"):
+        lines += [
+            f"env step {row['env_steps']}: warning: {task} was masked on "
+            f"{row[f'masked_streak_{task}']} consecutive updates: it is not learning"
+            for task in tasks if row[f"masked_streak_{task}"] >= MASKED_STREAK_WARNING
+        ]
     if lines:
         with open(run_dir / "events.log", "a") as f:
             f.write("".join(line + "\n" for line in lines))
@@ -578,6 +585,9 @@ class _StatsAccumulator:
         row |= {f"critic_loss_{t}": float(c) for t, c in zip(tasks, critic, strict=True)}
         row |= {f"alpha_{t}": float(a) for t, a in zip(tasks, alpha, strict=True)}
         row |= {f"extreme_{t}": int(e) for t, e in zip(tasks, extreme, strict=True)}
+        streak = agent.longest_extreme_streak.cpu().numpy()
+        agent.longest_extreme_streak.copy_(agent.extreme_streak)  # the next interval's start
+        row |= {f"masked_streak_{t}": int(n) for t, n in zip(tasks, streak, strict=True)}
         row |= {"extreme_total": int(total_extreme.sum()), "steps_per_s": round(steps_per_s, 2)}
         self._reset()
         return row

@@ -13,7 +13,7 @@ import torch
 import paco
 from continual.extend import action_drift
 from continual.growth import comp_layers, freeze_old_groups, grow
-from continual.report import auc, forward_transfer, reference_curve
+from continual.report import auc, format_report, forward_transfer, reference_curve
 from continual.scoring import Score, Scorer, best_index, reaches
 from continual.search import _ranks
 from continual.stage import assemble
@@ -372,3 +372,47 @@ def test_bad_inputs_are_one_line_errors(smoke, tmp_path, capsys):
         main(["extend", "--checkpoint", str(smoke)])
     assert stop.value.code == 2
     assert "--new-task" in capsys.readouterr().err
+
+
+def _large_value_base(smoke: Path, tmp_path: Path, shift: float = 1e5) -> Path:
+    """The smoke run with its critics' values shifted up by ``shift`` (output biases of every
+    group), as a long-trained base's critic predicts large returns: on a new task its TD error
+    starts far above ε, which is what masked every update of `paco extend` on a quick base."""
+    ckpt = read_checkpoint(run_checkpoints(smoke)[-1])
+    state = dict(ckpt["agent"])
+    for name in list(state):
+        if name.startswith(("critic.", "critic_target.")) and name.endswith("layers.2.bias"):
+            state[name] = state[name] + shift
+    run = tmp_path / "large-q"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text((smoke / "config.json").read_text())
+    save_checkpoint(run / "checkpoints" / checkpoint_name(ckpt["env_steps"]),
+                    ckpt | {"agent": state})
+    return run
+
+
+def test_extend_learns_on_a_base_whose_loss_starts_above_epsilon(smoke, tmp_path):
+    base = _large_value_base(smoke, tmp_path)
+    out = tmp_path / "ext"
+    record = _extend(base, out, "--new-task", "reach-wall-v3", "--search-steps", "120",
+                     "--grow-steps", "120", "--eval-every", "40", "--threshold", "1",
+                     "--eval-episodes", "1")
+    stage = record["stages"][0]
+    search, growth = stage["search"], stage["growth"]
+    eps = preset("smoke").agent.extreme_loss_threshold
+    assert search["critic_loss_start"] > 100 * eps  # the base shows the bug ...
+    assert search["updates"] > 0 and search["masked_updates"] == 0  # ... and nothing is masked
+    assert growth["updates"] > 0 and growth["masked_updates"] == 0
+    assert any(p["w"] != search["curve"][0]["w"] for p in search["curve"][1:]), "w_new stuck"
+    assert any(p["w"] != growth["curve"][0]["w"] for p in growth["curve"][1:]), "growth stuck"
+    assert stage["k_after"] == stage["k_before"] + 1
+    old, new = _agent_state(base), _agent_state(out)
+    for name in ("actor.net.layers.0.weight", "critic.q1.layers.2.bias"):
+        assert torch.equal(new[name][:2], old[name]), name  # the old groups, bit for bit
+    assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
+
+    report = format_report(record)
+    assert "masked as extreme;" in report and "WARNING" not in report
+    stuck = json.loads(json.dumps(record))
+    stuck["stages"][0]["growth"]["masked_updates"] = growth["updates"]
+    assert f"all {growth['updates']} updates of the growth were masked" in format_report(stuck)
