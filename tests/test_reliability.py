@@ -161,6 +161,22 @@ def test_injected_explosion_is_masked_and_reset_under_paco(tmp_path):
     assert all(float(r["critic_loss_push-v3"]) > 1e25 for r in rows[1:])
 
 
+def test_a_task_masked_on_every_update_is_reported(tmp_path, monkeypatch, capfd):
+    monkeypatch.setattr("paco.train.MASKED_STREAK_WARNING", 100)  # 1000 in a real run
+    cfg = replace(preset("smoke"), total_steps=600)
+    cfg = replace(cfg, agent=replace(cfg.agent, variant="maskout"))  # masked, never reset
+    run = tmp_path / "maskout"
+    train(cfg, run, progress=False, fault=FaultInjection("push-v3", at_step=300, scale=1e30))
+    rows = metrics(run)
+    # the longest run of consecutive masked updates in each interval: it goes on across them
+    assert [int(r["masked_streak_push-v3"]) for r in rows] == [0, 51, 151]
+    assert all(int(r["masked_streak_reach-v3"]) == 0 for r in rows)
+    warnings = [ln for ln in (run / "events.log").read_text().splitlines() if "warning" in ln]
+    assert warnings == ["env step 600: warning: push-v3 was masked on 151 consecutive updates: "
+                        "it is not learning"]
+    assert warnings[0] in capfd.readouterr().err
+
+
 def test_injected_explosion_stops_vanilla_with_a_clear_message(tmp_path):
     cfg = replace(preset("smoke"), total_steps=600)
     cfg = replace(cfg, agent=replace(cfg.agent, variant="vanilla"))
