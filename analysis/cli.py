@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from paco.counts import count
 from paco.errors import PacoError
 
 if TYPE_CHECKING:
@@ -90,11 +91,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                               "nearest evaluation, if within eval_every/2")
     options.add_argument("--video-format", choices=["auto", "mp4", "gif"], default="auto",
                          help="auto: MP4 if imageio-ffmpeg is installed, else GIF (default: auto)")
-    options.add_argument("--video-size", type=int, default=320, metavar="PX",
+    options.add_argument("--video-size", type=count, default=320, metavar="PX",
                          help="frame width and height, 64-480 (default: 320)")
     options.add_argument("--video-tasks", metavar="LIST",
                          help="render only these tasks, e.g. reach,push (default: every task)")
-    options.add_argument("--video-seed", type=int, default=12345, metavar="N",
+    options.add_argument("--video-seed", type=count, default=12345, metavar="N",
                          help="reset seed of the rendered episodes (default: 12345)")
 
 

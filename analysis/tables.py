@@ -18,6 +18,7 @@ import pandas as pd
 from analysis.loader import METHOD_NAMES, Run, Setting, group_runs, paper_results
 from analysis.style import format_steps
 from paco.config import flatten, to_dict
+from paco.counts import count
 from paco.errors import PacoError
 
 STD_KIND = "sample standard deviation (ddof=1)"
@@ -31,12 +32,12 @@ def parse_steps(text: str | None) -> list[int]:
     if not text:
         return []
     try:
-        steps = [float(s) for s in text.split(",") if s.strip()]
+        steps = [count(s) for s in text.split(",") if s.strip()]
     except ValueError:
-        raise PacoError(f"--at-steps expects env steps such as 1e6,2e6, got {text!r}") from None
-    if not steps or any(s <= 0 or s != int(s) for s in steps):
+        steps = []
+    if not steps or any(s <= 0 for s in steps):
         raise PacoError(f"--at-steps expects positive whole env steps such as 1e6,2e6, got {text!r}")
-    return sorted({int(s) for s in steps})
+    return sorted(set(steps))
 
 
 def success_at(run: Run, step: int | None) -> tuple[float, int] | None:

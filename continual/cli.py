@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from continual.options import SEARCHES, SEQUENCES, ExtendOptions, validate
+from paco.counts import count
 from paco.errors import PacoError
 
 _DEFAULTS = ExtendOptions()
@@ -34,21 +35,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--search", choices=SEARCHES, default=_DEFAULTS.search,
                    help="subspace search: SAC on w_new only, or CMA-ES over w_new "
                         f"(default: {_DEFAULTS.search})")
-    p.add_argument("--search-steps", type=int, default=_DEFAULTS.search_steps,
+    p.add_argument("--search-steps", type=count, default=_DEFAULTS.search_steps,
                    help=f"env steps per task for the search (default: {_DEFAULTS.search_steps})")
     p.add_argument("--threshold", type=float, default=_DEFAULTS.threshold,
                    help="success in [0, 1] that counts as solved in the subspace "
                         f"(default: {_DEFAULTS.threshold})")
-    p.add_argument("--grow-groups", type=int, default=_DEFAULTS.grow_groups,
+    p.add_argument("--grow-groups", type=count, default=_DEFAULTS.grow_groups,
                    help="new groups per layer when the search fails; 0 never grows "
                         f"(default: {_DEFAULTS.grow_groups})")
-    p.add_argument("--grow-steps", type=int, default=_DEFAULTS.grow_steps,
+    p.add_argument("--grow-steps", type=count, default=_DEFAULTS.grow_steps,
                    help=f"SAC env steps after growth (default: {_DEFAULTS.grow_steps})")
-    p.add_argument("--eval-every", type=int, default=_DEFAULTS.eval_every,
+    p.add_argument("--eval-every", type=count, default=_DEFAULTS.eval_every,
                    help=f"env steps between SAC evaluations (default: {_DEFAULTS.eval_every})")
-    p.add_argument("--eval-episodes", type=int,
+    p.add_argument("--eval-episodes", type=count,
                    help="episodes per score and per success table (default: the checkpoint's)")
-    p.add_argument("--seed", type=int, default=_DEFAULTS.seed, help="seed of the extension")
+    p.add_argument("--seed", type=count, default=_DEFAULTS.seed, help="seed of the extension")
     p.add_argument("--reference", type=Path, action="append", default=[], metavar="RUN_DIR",
                    help="a from-scratch single-task `paco train` run of a new task, for forward "
                         "transfer (repeatable, one per task)")

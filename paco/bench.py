@@ -38,6 +38,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from paco.counts import count
+
 if TYPE_CHECKING:
     import gymnasium as gym
     import torch
@@ -71,15 +73,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", choices=list(SIZES), default="quick",
                         help="paper (MT10 widths), quick (the quick preset) or tiny (seconds, "
                              "for tests); default quick")
-    parser.add_argument("--repeats", type=int,
+    parser.add_argument("--repeats", type=count,
                         help="timed rounds per case, or short runs for the train case "
                              "(at most 3) (default: 10, tiny: 3)")
-    parser.add_argument("--warmup", type=int, default=3,
+    parser.add_argument("--warmup", type=count, default=3,
                         help="untimed iterations of each side first; default 3")
     parser.add_argument("--json", action="store_true",
                         help="print a JSON list, one object per case, instead of a table")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda; default auto")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--threads", type=count, help="torch CPU threads (default: torch's)")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the networks of both sides (layer and update cases)")
     parser.add_argument("--cuda-graph", action="store_true",

@@ -14,6 +14,7 @@ from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
+from paco.counts import count
 from paco.errors import PacoError
 
 # Subcommands that live in their own modules; each module defines add_arguments(parser)
@@ -74,12 +75,12 @@ def add_train_options(p: argparse._ActionsContainer, *,
     add("--tasks", help="comma-separated Meta-World tasks (instead of --benchmark)")
     add("--goals", choices=["random", "fixed"])
     add("--variant", choices=["paco", "maskout", "vanilla", "mtsac"])
-    add("--steps", type=int, help="total env steps over all tasks")
-    add("--seed", type=int)
+    add("--steps", type=count, help="total env steps over all tasks")
+    add("--seed", type=count)
     add("--device", help="auto, cpu or cuda")
-    add("--episode-length", type=int)
-    add("--eval-every", type=int, help="env steps between evaluations")
-    add("--eval-episodes", type=int, help="evaluation episodes per task")
+    add("--episode-length", type=count)
+    add("--eval-every", type=count, help="env steps between evaluations")
+    add("--eval-episodes", type=count, help="evaluation episodes per task")
     add("--save-buffer", action="store_true",
         help="store the replay buffer in checkpoints (exact resume, larger files)")
     add("--run-dir", type=Path, help="run folder (default: checkpoints/<run name>)")
@@ -97,8 +98,8 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint: per-task success table")
     p.add_argument("--checkpoint", type=Path,
                    help="checkpoint file or run folder (default: newest under checkpoints/)")
-    p.add_argument("--episodes", type=int, help="episodes per task (default: the run's)")
-    p.add_argument("--seed", type=int, default=EVAL_SEED,
+    p.add_argument("--episodes", type=count, help="episodes per task (default: the run's)")
+    p.add_argument("--seed", type=count, default=EVAL_SEED,
                    help=f"evaluation seed (default: {EVAL_SEED})")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
@@ -177,7 +178,7 @@ def parse_fault(text: str | None, tasks: list[str]):
     try:
         task, rest = text.split("@")
         step, scale = rest.split(":")
-        fault = FaultInjection(resolve_task(task), int(step), float(scale))
+        fault = FaultInjection(resolve_task(task), count(step), float(scale))
     except ValueError:
         raise PacoError(f"--inject-fault expects TASK@STEP:SCALE, got {text!r}") from None
     if not 0 < fault.scale <= 1e38 or fault.at_step < 0:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from paco.counts import count
 from paco.errors import PacoError
 
 VARIANTS = ("paco", "maskout", "vanilla", "mtsac")
@@ -229,9 +230,7 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
                 return False
             raise ValueError
         if tp is int:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError
-            return int(float(value)) if isinstance(value, str) and "e" in value.lower() else int(value)
+            return count(value)
         if tp is float:
             return float(value)
         return str(value).strip()

@@ -134,6 +134,47 @@ def test_overrides_parse_types(tmp_path):
         load_toml(bad)
 
 
+COUNT_OPTIONS = [
+    (["train"], "--steps"), (["train"], "--eval-every"), (["train"], "--seed"),
+    (["extend", "--new-task", "reach-v3"], "--search-steps"),
+    (["extend", "--new-task", "reach-v3"], "--grow-groups"),
+    (["eval"], "--episodes"), (["analyze"], "--video-size"), (["bench"], "--repeats"),
+    (["sweep"], "--max-retries"), (["sweep"], "--steps"),
+]
+
+
+@pytest.mark.parametrize(("command", "flag"), COUNT_OPTIONS)
+def test_counts_take_e_notation_and_refuse_fractions(capsys, command, flag):
+    from paco.cli import build_parser
+
+    dest = flag.lstrip("-").replace("-", "_")
+    for text, value in (("1e3", 1000), ("2e7", 20_000_000), ("1e12", 10**12), ("7", 7)):
+        got = getattr(build_parser().parse_args([*command, flag, text]), dest)
+        assert type(got) is int and got == value
+    for text in ("1.5e0", "1e-3", "nan", "inf"):
+        with pytest.raises(SystemExit) as exc:
+            main([*command, flag, text])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"argument {flag}: " in err[0] and repr(text) in err[0], err
+
+
+def test_count_is_exact_and_shared_by_set_and_fault_specs():
+    from paco.cli import parse_fault
+    from paco.counts import count
+
+    assert count("12345678901234567890123") == 12345678901234567890123  # beyond float's 2**53
+    assert count("1.2345678901234567e16") == 12345678901234567
+    assert count(1e3) == 1000 and count(" 1_000 ") == 1000 and count("-5") == -5
+    assert apply_overrides(preset("smoke"), parse_set(["total_steps=2e7"])).total_steps == 20_000_000
+    for bad in ("total_steps=1.5e0", "total_steps=inf", "seed=1e-3"):
+        with pytest.raises(PacoError, match="is not of type int"):
+            apply_overrides(preset("smoke"), parse_set([bad]))
+    assert parse_fault("reach-v3@1e2:0.5", ["reach-v3"]).at_step == 100
+    with pytest.raises(PacoError, match="TASK@STEP:SCALE"):
+        parse_fault("reach-v3@2.5e0:0.5", ["reach-v3"])
+
+
 def test_help_documents_presets_and_keys(capsys):
     with pytest.raises(SystemExit):
         main(["train", "--help"])

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from paco.counts import count
 from paco.errors import PacoError
 from paco.sweep.grid import RECIPES
 
@@ -69,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="CPUs each trial reserves (default: 1)")
     e.add_argument("--gpus-per-trial", type=float, default=0.0, metavar="N",
                    help="GPUs each trial reserves, may be a fraction (default: 0)")
-    e.add_argument("--max-retries", type=int, default=2, metavar="N",
+    e.add_argument("--max-retries", type=count, default=2, metavar="N",
                    help="times a failed or preempted trial is resumed from its checkpoint "
                         "(default: 2)")
     e.add_argument("--no-progress", action="store_true", help="hide the overall progress bar")

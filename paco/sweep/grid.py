@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from paco.config import VARIANTS
+from paco.counts import count
 from paco.errors import PacoError
 
 M = 1_000_000
@@ -124,7 +125,7 @@ def parse_seeds(text: str) -> list[int]:
             continue
         lo, sep, hi = part.partition("-")
         try:
-            first, last = int(lo), int(hi) if sep else int(lo)
+            first, last = count(lo), count(hi) if sep else count(lo)
         except ValueError:
             raise PacoError(
                 f"--seeds expects seeds and ranges such as 0-9 or 0,3,5-7, got {text!r}"
