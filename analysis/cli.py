@@ -67,7 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     views.add_argument("--tables", action="store_true",
                        help="success mean ± std over seeds per method, beside the paper's (Table 6)")
     views.add_argument("--curves", action="store_true",
-                       help="mean success against env steps with a ± std band (Figure 5)")
+                       help="mean success against env steps with a ± std band (Figure 5), "
+                            "and per task for up to 10 tasks")
     views.add_argument("--continual", type=Path, metavar="PATH",
                        help="forgetting matrix and K over the stages, from a `paco extend` "
                             "report: extension.json, or the folder or checkpoint beside it")

@@ -57,6 +57,20 @@ def new_figure(width: float, height: float) -> tuple[Figure, plt.Axes]:
     return fig, ax
 
 
+def new_panels(count: int, width: float, height: float,
+               columns: int = 2) -> tuple[Figure, list[plt.Axes]]:
+    """A figure with ``count`` axes of ``width`` × ``height`` inches each, ``columns`` to a
+    row; the grid's spare cells are hidden."""
+    columns = min(columns, count)
+    rows = -(-count // columns)
+    fig, grid = plt.subplots(rows, columns, figsize=(width * columns, height * rows),
+                             layout="constrained", squeeze=False)
+    axes = list(grid.flat)
+    for spare in axes[count:]:
+        spare.set_visible(False)
+    return fig, axes[:count]
+
+
 def save(fig: Figure, stem: Path) -> list[Path]:
     """Write ``stem.png`` and ``stem.pdf``, close the figure, and return both paths."""
     stem.parent.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import pytest
@@ -83,6 +84,29 @@ def test_pca_coordinates_equal_sklearn(three_task_run, tmp_path, capsys):
         got = coords[column].to_numpy()
         assert np.allclose(got, expected[:, i], atol=1e-6) or np.allclose(got, -expected[:, i],
                                                                           atol=1e-6)
+
+
+def test_curves_draw_one_line_per_task_with_the_runs_values(smoke_run, tmp_path, capsys):
+    from analysis.curves import per_task_figure
+    from analysis.loader import load_run
+
+    rc, printed, _ = analyze(capsys, "--curves", "--runs", str(smoke_run.run_dir),
+                             "--out", str(tmp_path))
+    assert rc == 0
+    per_task = [Path(p) for p in printed if Path(p).name.startswith("task_curves_")]
+    assert [p.suffix for p in per_task] == [".png", ".pdf"]
+    for path in per_task:
+        check_file(path)
+    run = load_run(smoke_run.run_dir)
+    metrics = pd.read_csv(smoke_run.run_dir / "metrics.csv")
+    assert len(metrics) >= 2  # a curve, not a point
+    fig = per_task_figure(run.setting, [run])
+    (ax,) = fig.axes  # one run: one panel
+    assert [line.get_label() for line in ax.lines] == ["reach", "push"]
+    for line, task in zip(ax.lines, run.tasks, strict=True):
+        np.testing.assert_array_equal(line.get_xdata(), metrics["env_steps"])
+        np.testing.assert_allclose(line.get_ydata(), 100 * metrics[f"success_{task}"])
+    plt.close(fig)
 
 
 def test_all_writes_every_view_as_valid_files(three_task_run, capsys):

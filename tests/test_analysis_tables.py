@@ -139,6 +139,13 @@ def test_mixed_benchmarks_give_one_table_each(sweep, capsys):
         check_file(path)
 
 
+def test_per_task_curves_are_for_small_task_sets(tmp_path, capsys):
+    write_run(tmp_path / "runs" / "mt50", "paco", 0, {1000: 0.5}, tasks=tuple(BENCHMARKS["mt50"]))
+    rc, printed, err = analyze(capsys, "--curves", "--runs", str(tmp_path / "runs"))
+    assert rc == 0 and "MT50, random goals has 50 tasks; per-task curves are drawn for up to 10" in err
+    assert [Path(p).name for p in printed] == ["curves_mt50-random.png", "curves_mt50-random.pdf"]
+
+
 def test_no_runs_found(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     rc, _, err = analyze(capsys, "--tables", "--runs", str(tmp_path / "empty"))
