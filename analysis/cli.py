@@ -61,7 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     views = parser.add_argument_group("views")
     views.add_argument("--pca", action="store_true",
-                       help="2-D PCA of the tasks' compositional vectors (Figure 8); needs 3+ tasks")
+                       help="2-D PCA of the tasks' compositional vectors (Figure 8); needs 3+ "
+                            "tasks; after paco extend grew Φ, also of the composed parameters")
     views.add_argument("--heatmap", action="store_true",
                        help="the compositional matrix W with its values (Figures 6 and 7)")
     views.add_argument("--tables", action="store_true",

@@ -219,6 +219,14 @@ class Checkpoint:
         return self.policy.config.agent.variant
 
     @property
+    def grown_groups(self) -> range:
+        """The columns of W (groups of Φ) that ``paco extend`` added, found from the
+        ``extension.json`` beside the checkpoint; empty for a trained run."""
+        k = self.composition.shape[1]
+        trained = trained_groups(self.run_dir)
+        return range(k if trained is None else trained, k)
+
+    @property
     def name(self) -> str:
         """``step_000000000400``: the file's stem, used in output names."""
         return self.path.stem
@@ -257,6 +265,8 @@ class Extension:
     stage_labels: list[str]
     success: np.ndarray
     """Success (fraction) on task j after stage i; NaN where it was not measured."""
+    base_checkpoint: Path | None
+    """The checkpoint that was extended, as the report names it (None if it does not)."""
 
 
 def find_extension(path: Path) -> Path:
@@ -288,7 +298,30 @@ def load_extension(path: Path) -> Extension:
     tasks, labels, success = _matrix(file, _need(file, data, "forgetting_matrix", "the report"))
     if np.nanmax(np.append(success, 0.0)) > 1.0 or np.nanmin(np.append(success, 0.0)) < 0.0:
         raise PacoError(f"{file}: success values must be fractions in [0, 1]")
-    return Extension(file, stages, tasks, labels, success)
+    base = data.get("base_checkpoint")
+    return Extension(file, stages, tasks, labels, success, Path(base) if isinstance(base, str) else None)
+
+
+def trained_groups(run_dir: Path) -> int | None:
+    """K of the trained run that the ``paco extend`` reports in ``run_dir`` grew from; None
+    for a run folder without a report.
+
+    Each report names its base checkpoint; when that is an extended run too (an extend of an
+    extend), its report is read as well, as long as the base is still where the report says.
+    """
+    k, seen = None, set()
+    file = Path(run_dir) / EXTENSION_FILE
+    while file.exists() and file.resolve() not in seen:
+        seen.add(file.resolve())
+        ext = load_extension(file)
+        k = ext.stages[0].num_groups_before
+        base = ext.base_checkpoint
+        if base is None or not base.exists():
+            print(f"note: {file} extends {base}, which is gone; groups it may have grown "
+                  "are not marked", file=sys.stderr)
+            break
+        file = (run_dir_of(base) or base.parent) / EXTENSION_FILE
+    return k
 
 
 def _need(file: Path, obj: Any, key: str, where: str) -> Any:

@@ -2,6 +2,11 @@
 
 Each task is one sample (its row w_τ of W), so tasks that the agent composes alike land close
 together. The coordinates are written as CSV beside the figure, for checking and re-plotting.
+
+After ``paco extend`` grew Φ, a new task's w is one-hot on a new group, which is itself Φ
+composed at some old point: W's rows are then in different bases, and the new task sits where
+its basis puts it, not where its policy is. Such tasks are marked, and a second panel
+projects every task's composed actor parameters θ_τ = Φ w_τ instead, one basis for all.
 """
 
 from __future__ import annotations
@@ -10,12 +15,15 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 from matplotlib.axes import Axes
 from matplotlib.transforms import Bbox
 from sklearn.decomposition import PCA
+from torch import nn
 
 from analysis import style
 from analysis.loader import Checkpoint
+from continual.growth import comp_layers
 from paco.envs import short_name
 
 # Label offsets tried around each point, in typographic points: right, left, above, below,
@@ -41,29 +49,71 @@ def problem(tasks: list[str], composition: np.ndarray) -> str | None:
     return None
 
 
-def pca_coords(composition: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The T × 2 projection of W's rows and the fraction of variance each axis explains."""
+def pca_coords(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The T × 2 projection of the rows of ``samples`` and the fraction of variance each axis
+    explains. An axis along which the rows do not vary (ratio 0, as when a grown task sits on
+    an old one) gets coordinate 0 rather than rounding noise."""
     pca = PCA(n_components=2)
-    return pca.fit_transform(composition), pca.explained_variance_ratio_
+    with np.errstate(invalid="ignore", divide="ignore"):  # rows that do not vary at all: 0/0
+        coords = pca.fit_transform(samples)
+        ratio = np.nan_to_num(pca.explained_variance_ratio_)
+    coords[:, ratio < 1e-12] = 0.0
+    return coords, ratio
 
 
-def plot(tasks: list[str], composition: np.ndarray, stem: Path, title: str) -> list[Path]:
-    """Write the labelled scatter (PNG, PDF) and its coordinates (CSV); return the paths."""
-    coords, ratio = pca_coords(composition)
+@torch.no_grad()
+def composed_actor(actor: nn.Module, composition: torch.Tensor) -> np.ndarray:
+    """θ_τ = Φ w_τ for every task: per row of W, the composed weight and bias of each of the
+    actor's compositional layers, flattened and concatenated (T × parameters)."""
+    parts = []
+    for layer in comp_layers(actor):
+        weight, bias = layer.compose(composition)
+        parts += [weight.flatten(1), bias]
+    return torch.cat(parts, dim=1).double().numpy()
+
+
+def plot(tasks: list[str], composition: np.ndarray, stem: Path, title: str,
+         grown: np.ndarray | None = None, params: np.ndarray | None = None) -> list[Path]:
+    """Write the labelled scatter (PNG, PDF) and its coordinates (CSV); return the paths.
+
+    With ``grown`` (per task: does its w use groups that ``paco extend`` added?) and
+    ``params`` (`composed_actor`), those tasks are marked, and a second panel projects the
+    composed parameters; the CSV gains the columns ``grown``, ``theta_pc1`` and ``theta_pc2``.
+    """
     names = [short_name(t) for t in tasks]
+    panels = [(composition, "w_τ: rows of W")]
+    if params is not None:
+        panels.append((params, "θ_τ = Φ w_τ: composed actor parameters"))
+    projected = [pca_coords(samples) for samples, _ in panels]
+    columns = {"task": names, "pc1": projected[0][0][:, 0], "pc2": projected[0][0][:, 1]}
+    if params is not None:
+        columns |= {"grown": grown, "theta_pc1": projected[1][0][:, 0],
+                    "theta_pc2": projected[1][0][:, 1]}
     csv = stem.with_name(stem.name + ".csv")
     csv.parent.mkdir(parents=True, exist_ok=True)
-    pd.DataFrame({"task": names, "pc1": coords[:, 0], "pc2": coords[:, 1]}).to_csv(csv, index=False)
+    pd.DataFrame(columns).to_csv(csv, index=False)
 
-    grow = float(np.clip(np.sqrt(len(tasks) / 12), 1.0, 2.0))  # room for MT50's 50 labels
-    fig, ax = style.new_figure(6.0 * grow, 4.8 * grow)
-    ax.scatter(coords[:, 0], coords[:, 1], s=40, color=style.OKABE_ITO[0], zorder=3)
-    ax.set_xlabel(f"PC1 ({100 * ratio[0]:.1f} % of variance)")
-    ax.set_ylabel(f"PC2 ({100 * ratio[1]:.1f} % of variance)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.margins(0.2)
-    _place_labels(ax, coords, names)
+    size = float(np.clip(np.sqrt(len(tasks) / 12), 1.0, 2.0))  # room for MT50's 50 labels
+    fig, axes = style.new_panels(len(panels), 6.0 * size, 4.8 * size)
+    marked = np.zeros(len(tasks), bool) if grown is None else np.asarray(grown, bool)
+    for ax, (coords, ratio), (_, what) in zip(axes, projected, panels, strict=True):
+        ax.scatter(*coords[~marked].T, s=40, color=style.OKABE_ITO[0], zorder=3)
+        if marked.any():
+            ax.scatter(*coords[marked].T, s=60, marker="D", facecolors="none", linewidths=1.5,
+                       color=style.OKABE_ITO[3], zorder=3,
+                       label="w uses groups added by paco extend")
+        ax.set_xlabel(f"PC1 ({100 * ratio[0]:.1f} % of variance)")
+        ax.set_ylabel(f"PC2 ({100 * ratio[1]:.1f} % of variance)")
+        ax.set_title(what if len(panels) > 1 else title)
+        ax.grid(alpha=0.3)
+        ax.margins(0.2)
+        _place_labels(ax, coords, names)
+    if len(panels) > 1:
+        axes[0].legend(loc="best", frameon=False, fontsize=8)
+        fig.suptitle(title)
+        fig.supxlabel("A marked task's w is in the basis of its new groups, so its place on the "
+                      "left says nothing about its policy; the right panel compares the "
+                      "policies themselves, in one basis.", fontsize=8, color="0.35")
     return [*style.save(fig, stem), csv]
 
 
@@ -109,5 +159,12 @@ def _overlap(a: Bbox, b: Bbox) -> float:
 
 
 def write(ck: Checkpoint, out: Path) -> list[Path]:
-    """Figure 8 for one checkpoint: ``pca_<checkpoint>.{png,pdf,csv}`` in ``out``."""
-    return plot(ck.tasks, ck.composition, out / f"pca_{ck.name}", f"PCA of W: {ck.label}")
+    """Figure 8 for one checkpoint: ``pca_<checkpoint>.{png,pdf,csv}`` in ``out``; for a run
+    whose Φ ``paco extend`` grew, with the grown tasks marked and the θ panel beside it."""
+    w = ck.composition
+    grown_columns = list(ck.grown_groups)
+    if not grown_columns:
+        return plot(ck.tasks, w, out / f"pca_{ck.name}", f"PCA of W: {ck.label}")
+    grown = (w[:, grown_columns] != 0).any(axis=1)
+    params = composed_actor(ck.policy.agent.actor, ck.policy.composition)
+    return plot(ck.tasks, w, out / f"pca_{ck.name}", f"PCA: {ck.label}", grown, params)

@@ -5,6 +5,7 @@ The module trains two tiny real runs (3 tasks and 2 tasks, one evaluation each) 
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from PIL import Image
 from sklearn.decomposition import PCA
 
@@ -165,6 +167,48 @@ def test_checkpoint_label_and_run_folder_survive_a_rename(three_task_run, tmp_pa
     outside = load_checkpoints([moved])[0]
     assert outside.env_steps == 150 and outside.run_dir == tmp_path
     assert outside.label == f"{tmp_path.name}\nat 150 env steps"
+
+
+def grown_extension(base: Path, out: Path, task: str) -> list[float]:
+    """``paco extend`` that must grow Φ by one group and does not train it (no search, no SAC
+    after growth), so the new task's policy is Φ composed at the best old point; returns that
+    point's w."""
+    rc = main(["extend", "--checkpoint", str(base), "--out", str(out), "--new-task", task,
+               "--search-steps", "0", "--threshold", "1", "--grow-groups", "1",
+               "--grow-steps", "0", "--eval-episodes", "1", "--no-progress"])
+    assert rc == 0
+    (stage,) = json.loads((out / "extension.json").read_text())["stages"]
+    assert stage["decision"] == "grown"
+    return stage["search"]["best"]["w"]
+
+
+def test_pca_of_a_grown_run_marks_new_bases_and_compares_policies(smoke_run, tmp_path, capsys):
+    from analysis.pca import composed_actor
+
+    base, extended = smoke_run.run_dir, tmp_path / "ext"
+    w_best = grown_extension(base, extended, "reach-wall-v3")
+    rc, printed, _ = analyze(capsys, "--pca", "--checkpoint", str(extended),
+                             "--out", str(tmp_path / "out"))
+    assert rc == 0
+    for path in printed:
+        check_file(Path(path))
+    coords = pd.read_csv(next(Path(p) for p in printed if p.endswith(".csv")))
+    assert list(coords["task"]) == ["reach", "push", "reach-wall"]
+    assert list(coords["grown"]) == [False, False, True]
+
+    # In θ = Φ w, the grown task is where the old point it starts from is: its new group is
+    # Φ composed at that point, and its w is one-hot on that group.
+    old, new = paco.load(base), paco.load(extended)
+    assert new.composition[2].tolist() == [0.0, 0.0, 1.0]
+    expected = np.concatenate([composed_actor(old.agent.actor, old.composition),
+                               composed_actor(old.agent.actor, torch.tensor([w_best]))])
+    np.testing.assert_allclose(composed_actor(new.agent.actor, new.composition), expected,
+                               rtol=0, atol=1e-6)
+    want = PCA(n_components=2).fit_transform(expected)
+    for i, column in enumerate(("theta_pc1", "theta_pc2")):
+        got = coords[column].to_numpy()
+        sign = 1.0 if got @ want[:, i] >= 0 else -1.0
+        np.testing.assert_allclose(got, sign * want[:, i], rtol=0, atol=1e-5)
 
 
 def test_pca_needs_three_tasks(two_task_run, capsys):

@@ -295,6 +295,27 @@ def test_continual_views(tmp_path, capsys):
     assert np.isnan(table.loc["drawer-close-v3", "window-open-v3"])
 
 
+def test_grown_groups_follow_a_chain_of_extensions(tmp_path, capsys):
+    from analysis.loader import trained_groups
+
+    runs = {name: tmp_path / name for name in ("base", "ext1", "ext2")}
+    for run in runs.values():
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "config.json").write_text("{}")
+        (run / "checkpoints" / "step_000000000001.ckpt").write_bytes(b"")
+    for name, base, k in (("ext1", "base", 2), ("ext2", "ext1", 4)):
+        report = json.loads(json.dumps(EXTENSION))
+        report["stages"][0]["k_before"] = k
+        report["base_checkpoint"] = str(runs[base] / "checkpoints" / "step_000000000001.ckpt")
+        (runs[name] / "extension.json").write_text(json.dumps(report))
+    assert trained_groups(runs["base"]) is None
+    assert trained_groups(runs["ext1"]) == 2
+    assert trained_groups(runs["ext2"]) == 2  # ext1's groups were grown too
+    shutil.rmtree(runs["ext1"])
+    assert trained_groups(runs["ext2"]) == 4
+    assert "which is gone; groups it may have grown are not marked" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(("drop", "message"), [
     ("k_after", "stages[1] has no 'k_after'"),
     ("forgetting_matrix", "the report has no 'forgetting_matrix'"),
