@@ -316,7 +316,9 @@ def trained_groups(run_dir: Path) -> int | None:
         ext = load_extension(file)
         k = ext.stages[0].num_groups_before
         base = ext.base_checkpoint
-        if base is None or not base.exists():
+        if base is None:
+            break
+        if not base.exists():
             print(f"note: {file} extends {base}, which is gone; groups it may have grown "
                   "are not marked", file=sys.stderr)
             break
