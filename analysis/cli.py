@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from paco.counts import count
 from paco.errors import PacoError
 
 if TYPE_CHECKING:
@@ -60,13 +61,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     views = parser.add_argument_group("views")
     views.add_argument("--pca", action="store_true",
-                       help="2-D PCA of the tasks' compositional vectors (Figure 8); needs 3+ tasks")
+                       help="2-D PCA of the tasks' compositional vectors (Figure 8); needs 3+ "
+                            "tasks; after paco extend grew Φ, also of the composed parameters")
     views.add_argument("--heatmap", action="store_true",
                        help="the compositional matrix W with its values (Figures 6 and 7)")
     views.add_argument("--tables", action="store_true",
                        help="success mean ± std over seeds per method, beside the paper's (Table 6)")
     views.add_argument("--curves", action="store_true",
-                       help="mean success against env steps with a ± std band (Figure 5)")
+                       help="mean success against env steps with a ± std band (Figure 5), "
+                            "and per task for up to 10 tasks")
     views.add_argument("--continual", type=Path, metavar="PATH",
                        help="forgetting matrix and K over the stages, from a `paco extend` "
                             "report: extension.json, or the folder or checkpoint beside it")
@@ -90,11 +93,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                               "nearest evaluation, if within eval_every/2")
     options.add_argument("--video-format", choices=["auto", "mp4", "gif"], default="auto",
                          help="auto: MP4 if imageio-ffmpeg is installed, else GIF (default: auto)")
-    options.add_argument("--video-size", type=int, default=320, metavar="PX",
+    options.add_argument("--video-size", type=count, default=320, metavar="PX",
                          help="frame width and height, 64-480 (default: 320)")
     options.add_argument("--video-tasks", metavar="LIST",
                          help="render only these tasks, e.g. reach,push (default: every task)")
-    options.add_argument("--video-seed", type=int, default=12345, metavar="N",
+    options.add_argument("--video-seed", type=count, default=12345, metavar="N",
                          help="reset seed of the rendered episodes (default: 12345)")
 
 

@@ -139,6 +139,13 @@ def test_mixed_benchmarks_give_one_table_each(sweep, capsys):
         check_file(path)
 
 
+def test_per_task_curves_are_for_small_task_sets(tmp_path, capsys):
+    write_run(tmp_path / "runs" / "mt50", "paco", 0, {1000: 0.5}, tasks=tuple(BENCHMARKS["mt50"]))
+    rc, printed, err = analyze(capsys, "--curves", "--runs", str(tmp_path / "runs"))
+    assert rc == 0 and "MT50, random goals has 50 tasks; per-task curves are drawn for up to 10" in err
+    assert [Path(p).name for p in printed] == ["curves_mt50-random.png", "curves_mt50-random.pdf"]
+
+
 def test_no_runs_found(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     rc, _, err = analyze(capsys, "--tables", "--runs", str(tmp_path / "empty"))
@@ -286,6 +293,27 @@ def test_continual_views(tmp_path, capsys):
     assert list(table.index) == ["base", "drawer-close-v3", "window-open-v3", "button-press-v3"]
     assert table.loc["window-open-v3", "drawer-close-v3"] == 60.0
     assert np.isnan(table.loc["drawer-close-v3", "window-open-v3"])
+
+
+def test_grown_groups_follow_a_chain_of_extensions(tmp_path, capsys):
+    from analysis.loader import trained_groups
+
+    runs = {name: tmp_path / name for name in ("base", "ext1", "ext2")}
+    for run in runs.values():
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "config.json").write_text("{}")
+        (run / "checkpoints" / "step_000000000001.ckpt").write_bytes(b"")
+    for name, base, k in (("ext1", "base", 2), ("ext2", "ext1", 4)):
+        report = json.loads(json.dumps(EXTENSION))
+        report["stages"][0]["k_before"] = k
+        report["base_checkpoint"] = str(runs[base] / "checkpoints" / "step_000000000001.ckpt")
+        (runs[name] / "extension.json").write_text(json.dumps(report))
+    assert trained_groups(runs["base"]) is None
+    assert trained_groups(runs["ext1"]) == 2
+    assert trained_groups(runs["ext2"]) == 2  # ext1's groups were grown too
+    shutil.rmtree(runs["ext1"])
+    assert trained_groups(runs["ext2"]) == 4
+    assert "which is gone; groups it may have grown are not marked" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("drop", "message"), [
