@@ -29,6 +29,9 @@ CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
 EXTENSION_FILE = "extension.json"
 """The report `paco extend` writes in its run folder."""
+BEST_CHECKPOINT = "best.ckpt"
+"""In a run's ``checkpoints/``: the checkpoint with the best mean evaluation success so far.
+Its name is not ``step_*``, so it is never counted among the newest checkpoints."""
 
 
 def _umask() -> int:
@@ -121,19 +124,59 @@ def run_checkpoints(run_dir: Path) -> list[Path]:
     return sorted((Path(run_dir) / "checkpoints").glob(f"step_*{SUFFIX}"))
 
 
-def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint file, or a run folder meaning its newest checkpoint."""
+def best_checkpoint(run_dir: Path) -> Path:
+    """Where a run folder keeps its best checkpoint."""
+    return Path(run_dir) / "checkpoints" / BEST_CHECKPOINT
+
+
+def resolve_checkpoint(path: str | Path, best: bool = False) -> Path:
+    """A checkpoint file, or a run folder meaning its newest checkpoint (with ``best``, its
+    best one). Every command and ``paco.load`` resolve what they are given here."""
     path = Path(path)
+    if best:
+        return _best_of(path)
     if path.is_dir():
         found = run_checkpoints(path)
         if not found:
-            if (path / "checkpoints").is_dir() or (path / CONFIG_FILE).exists():
+            if _is_run(path):
                 raise PacoError(f"run folder {path} has no checkpoint yet")
             raise PacoError(f"{path} is a folder with no paco run or checkpoint in it")
         return found[-1]
     if not path.exists():
         raise PacoError(f"checkpoint not found: {path}")
     return path
+
+
+def _best_of(run_dir: Path) -> Path:
+    if not run_dir.exists():
+        raise PacoError(f"run folder not found: {run_dir}")
+    if not run_dir.is_dir():
+        raise PacoError(f"--best takes a run folder, and {run_dir} is a checkpoint file; "
+                        "drop --best to use that file")
+    file = best_checkpoint(run_dir)
+    if file.exists():
+        return file
+    if _is_run(run_dir):
+        raise PacoError(f"run folder {run_dir} has no {BEST_CHECKPOINT} (paco train writes it "
+                        "from its first evaluation on; older runs and paco extend's have none); "
+                        "drop --best to use its newest checkpoint")
+    raise PacoError(f"{run_dir} is a folder with no paco run in it")
+
+
+def selection_of(payload: dict[str, Any], path: Path) -> dict[str, Any] | None:
+    """The training evaluation a best checkpoint was chosen on, ``{"mean_success": float,
+    "env_steps": int}``, or None for any other checkpoint; a malformed one is broken."""
+    if "best" not in payload:
+        return None
+    try:
+        best = payload["best"]
+        return {"mean_success": float(best["mean_success"]), "env_steps": int(best["env_steps"])}
+    except (KeyError, TypeError, ValueError):
+        raise BrokenCheckpointError(f"{path} holds a malformed best-checkpoint record") from None
+
+
+def _is_run(path: Path) -> bool:
+    return (path / "checkpoints").is_dir() or (path / CONFIG_FILE).exists()
 
 
 def run_dir_of(file: Path) -> Path | None:

@@ -1,7 +1,8 @@
 """The training loop: collect with one env per task, update, evaluate, checkpoint, resume.
 
 A run folder holds ``config.json`` (full config, versions, Meta-World settings, seed),
-``metrics.csv`` (one row per evaluation) and ``checkpoints/step_<env steps>.ckpt``.
+``metrics.csv`` (one row per evaluation), ``checkpoints/step_<env steps>.ckpt`` (the newest
+few) and ``checkpoints/best.ckpt`` (the best evaluation so far).
 """
 
 from __future__ import annotations
@@ -33,11 +34,13 @@ from paco.checkpoint import (
     BrokenCheckpointError,
     atomic_write_bytes,
     atomic_write_json,
+    best_checkpoint,
     checkpoint_name,
     first_non_finite,
     read_checkpoint,
     run_checkpoints,
     save_checkpoint,
+    selection_of,
 )
 from paco.config import TrainConfig, from_dict, to_dict, validate
 from paco.envs import (
@@ -260,14 +263,68 @@ def _newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
         try:
             return read_checkpoint(path)
         except PacoError as e:
-            moved = ""
-            if isinstance(e, BrokenCheckpointError):
-                aside = path.with_name(path.name + ".corrupt")
-                with contextlib.suppress(OSError):
-                    path.rename(aside)
-                    moved = f"; moved it aside to {aside.name}"
-            print(f"warning: {e}{moved}; trying an older checkpoint", file=sys.stderr)
+            print(f"warning: {e}{_set_aside(path, e)}; trying an older checkpoint", file=sys.stderr)
     return None
+
+
+def _set_aside(path: Path, e: PacoError) -> str:
+    """Rename a broken checkpoint ``*.corrupt`` (kept, never read as a checkpoint again) and
+    say so for the warning; one that could not be read at all is left where it is."""
+    if isinstance(e, BrokenCheckpointError):
+        aside = path.with_name(path.name + ".corrupt")
+        with contextlib.suppress(OSError):
+            path.rename(aside)
+            return f"; moved it aside to {aside.name}"
+    return ""
+
+
+def is_new_best(score: float, best: dict[str, Any] | None) -> bool:
+    """Whether an evaluation's mean success replaces ``best``, the record of the best so far
+    (None before the first); ties go to the later evaluation, the one trained longer."""
+    return best is None or score >= best["mean_success"]
+
+
+def save_best(run_dir: Path, payload: dict[str, Any], score: float) -> dict[str, Any]:
+    """Write ``checkpoints/best.ckpt`` from a step checkpoint's payload, with the score it was
+    chosen on; return that record. It leaves out the replay buffer: nothing resumes from it."""
+    record = {"mean_success": score, "env_steps": payload["env_steps"]}
+    body = {k: v for k, v in payload.items() if k != "buffer"}
+    save_checkpoint(best_checkpoint(run_dir), body | {"best": record})
+    return record
+
+
+def read_best(run_dir: Path) -> dict[str, Any] | None:
+    """The score a run's best.ckpt was chosen on (see `selection_of`), so a resumed run knows
+    the score to beat; None if it has none. A broken one is moved aside, and one that cannot
+    be read is skipped, with a one-line warning: the run goes on as if it had no best."""
+    path = best_checkpoint(run_dir)
+    if not path.exists():
+        return None
+    try:
+        record = selection_of(read_checkpoint(path), path)
+        if record is None:
+            raise BrokenCheckpointError(f"{path} holds no score it was chosen on")
+        return record
+    except PacoError as e:
+        print(f"warning: {e}{_set_aside(path, e)}; going on with no best checkpoint so far",
+              file=sys.stderr)
+        return None
+
+
+def _weigh_resumed(run_dir: Path, ckpt: dict[str, Any], rows: list[dict[str, Any]],
+                   best: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The best so far, once the resumed checkpoint's own evaluation (its metrics row, if it has
+    one) is weighed again: a kill between writing it and best.ckpt, or a run from before paco
+    kept a best, would otherwise lose it. A best as late or later stays as it is."""
+    steps = ckpt["env_steps"]
+    if not rows or int(rows[-1]["env_steps"]) != steps:
+        return best
+    if best is not None and best["env_steps"] >= steps:
+        return best
+    score = float(rows[-1]["mean_success"])
+    if is_new_best(score, best):
+        return save_best(run_dir, ckpt, score)
+    return best
 
 
 def read_run_config(run_dir: Path) -> TrainConfig:
@@ -325,6 +382,7 @@ def train(
               f"N > {done} to train it further", file=sys.stderr)
         log = MetricsLog(run_dir / METRICS_FILE)
         log.load(done)
+        _weigh_resumed(run_dir, ckpt, log.rows, read_best(run_dir))
         last = log.rows[-1] if log.rows else {}
         success = np.array([float(last.get(f"success_{t}") or "nan") for t in tasks])
         return RunResult(run_dir, tasks, success, done, 0.0, agent_from_checkpoint(ckpt, run_dir))
@@ -348,6 +406,9 @@ def train(
     elif resume:
         print(f"no valid checkpoint in {run_dir}; starting it from step 0", file=sys.stderr)
         metrics.load(0)
+    best = read_best(run_dir) if resume else None
+    if ckpt is not None:
+        best = _weigh_resumed(run_dir, ckpt, metrics.rows, best)
     write_run_config(run_dir, config, tasks, device)
     agent.to(device)
 
@@ -378,7 +439,11 @@ def train(
         last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
         return PacoError(f"training diverged at {env_steps} env steps: {what}{last}")
 
-    def checkpoint() -> None:
+    def checkpoint(score: float | None = None) -> None:
+        """The step checkpoint, and best.ckpt too when an evaluation's ``score`` ties or beats
+        the best so far (written second, so a kill between the two loses no best for good:
+        see `_weigh_resumed`)."""
+        nonlocal best
         payload = checkpoint_payload(agent, config, tasks, env_steps, updates, np_rng)
         if config.save_buffer:
             payload["buffer"] = _to_cpu(buffer.state_dict())
@@ -390,6 +455,8 @@ def train(
         save_checkpoint(run_dir / "checkpoints" / checkpoint_name(env_steps), payload)
         for old in run_checkpoints(run_dir)[:-KEEP_CHECKPOINTS]:
             old.unlink(missing_ok=True)
+        if score is not None and is_new_best(score, best):
+            best = save_best(run_dir, payload, score)
 
     clock = PhaseClock(timings, device)
     with _StopFlag() as stop, one_blas_thread():
@@ -436,7 +503,7 @@ def train(
                                 (env_steps - timer_steps) / max(elapsed, 1e-9))
                 metrics.append(row)
                 _log_extremes(run_dir, row, tasks, config.agent.variant)
-                checkpoint()
+                checkpoint(row["mean_success"])  # as metrics.csv has it, rounded
                 result.success = success
                 last_success = float(success.mean())
                 bar.set_postfix_str(f"success={last_success:.2f}")

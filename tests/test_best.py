@@ -1,0 +1,159 @@
+"""The best checkpoint of a run: kept beside the newest, through kills and resumes (real short
+runs, no mocks)."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from paco.checkpoint import (
+    BEST_CHECKPOINT,
+    best_checkpoint,
+    checkpoint_name,
+    latest_run,
+    read_checkpoint,
+    resolve_checkpoint,
+    run_checkpoints,
+)
+from paco.cli import main
+from paco.config import TrainConfig, preset
+from paco.train import is_new_best, read_best, save_best, train
+
+TASKS = ("drawer-close-v3", "reach-v3")
+FLAGS = ["--preset", "smoke", "--tasks", ",".join(TASKS), "--seed", "4", "--eval-every", "100",
+         "--eval-episodes", "2", "--save-buffer", "--no-progress"]
+"""The scenario's `paco train` options, as `scenario` sets them."""
+
+
+def scenario(total_steps: int) -> TrainConfig:
+    """The smoke preset on drawer-close and reach, seed 4, evaluated every 100 env steps on 2
+    episodes per task: its mean success goes 0, 0.5, 0, 0, rising then falling. With the
+    buffer saved, a run stopped at an evaluation and resumed is the uninterrupted run."""
+    cfg = preset("smoke")
+    return replace(cfg, env=replace(cfg.env, tasks=TASKS), seed=4, eval_every=100,
+                   eval_episodes=2, save_buffer=True, total_steps=total_steps)
+
+
+def metrics(run: Path) -> list[dict[str, str]]:
+    with open(run / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def scores(run: Path) -> list[float]:
+    return [float(r["mean_success"]) for r in metrics(run)]
+
+
+def check_best(run: Path) -> dict:
+    """best.ckpt is the last evaluation with the highest mean success in metrics.csv, stores
+    that score, and holds the weights of the step checkpoint of that evaluation (if kept)."""
+    rows = metrics(run)
+    top = max(float(r["mean_success"]) for r in rows)
+    steps = [int(r["env_steps"]) for r in rows if float(r["mean_success"]) == top][-1]
+    best = read_checkpoint(best_checkpoint(run))
+    assert best["best"] == {"mean_success": top, "env_steps": steps}
+    assert best["env_steps"] == steps and "buffer" not in best
+    step = run / "checkpoints" / checkpoint_name(steps)
+    if step.exists():
+        kept = read_checkpoint(step)["agent"]
+        assert kept.keys() == best["agent"].keys()
+        assert all(torch.equal(kept[k], best["agent"][k]) for k in kept)
+    return best
+
+
+@pytest.fixture(scope="module")
+def history(tmp_path_factory) -> Path:
+    """The scenario's uninterrupted run, 400 env steps."""
+    run = tmp_path_factory.mktemp("best") / "run"
+    train(scenario(400), run, progress=False)
+    assert scores(run) == [0.0, 0.5, 0.0, 0.0], "the scenario no longer rises then falls"
+    return run
+
+
+@pytest.fixture(scope="module")
+def half(tmp_path_factory) -> Path:
+    """The scenario stopped at its best evaluation, 200 env steps (copy it to resume it)."""
+    run = tmp_path_factory.mktemp("best") / "half"
+    train(scenario(200), run, progress=False)
+    return run
+
+
+def copy_of(run: Path, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(run, tmp_path / run.name))
+
+
+def test_ties_go_to_the_later_evaluation():
+    best = None
+    for steps, score in enumerate([0.0, 0.5, 1.0, 0.5, 1.0, 0.0]):
+        if is_new_best(score, best):
+            best = {"mean_success": score, "env_steps": steps}
+    assert best == {"mean_success": 1.0, "env_steps": 4}
+    assert not is_new_best(0.49, {"mean_success": 0.5, "env_steps": 0})
+
+
+def test_a_run_that_rises_then_falls_keeps_its_best_beside_the_newest(history):
+    best = check_best(history)
+    assert best["env_steps"] == 200
+    assert (history / "checkpoints" / checkpoint_name(200)).exists()  # so the weights were compared
+    names = [p.name for p in run_checkpoints(history)]
+    assert names == [checkpoint_name(s) for s in (200, 300, 400)]  # best.ckpt not among them
+    assert resolve_checkpoint(history).name == checkpoint_name(400)
+    assert resolve_checkpoint(history, best=True) == best_checkpoint(history)
+    assert latest_run(history.parent) == history
+
+
+def test_a_resumed_run_that_never_beats_the_best_leaves_it_byte_identical(history, half, tmp_path):
+    run = copy_of(half, tmp_path)
+    before = best_checkpoint(run).read_bytes()
+    assert read_best(run) == {"mean_success": 0.5, "env_steps": 200}
+    train(scenario(400), run, resume=True, progress=False)
+    assert scores(run) == scores(history)  # the resumed evaluations all stayed below 0.5
+    assert best_checkpoint(run).read_bytes() == before
+    check_best(run)
+
+
+def test_a_best_write_cut_off_by_a_kill_is_made_on_resume(half, tmp_path):
+    run = copy_of(half, tmp_path)
+    # As if killed after step 200's checkpoint was written and before best.ckpt was: the best
+    # is still the one chosen at 100 env steps, on 0.0.
+    save_best(run, read_checkpoint(run / "checkpoints" / checkpoint_name(100)), 0.0)
+    train(scenario(300), run, resume=True, progress=False)
+    assert check_best(run)["env_steps"] == 200
+
+
+def test_a_corrupt_best_is_moved_aside_with_one_warning(half, tmp_path, capsys):
+    run = copy_of(half, tmp_path)
+    good = best_checkpoint(run).read_bytes()
+    best_checkpoint(run).write_bytes(good[:-100])
+    capsys.readouterr()
+    train(scenario(300), run, resume=True, progress=False)
+    warnings = [line for line in capsys.readouterr().err.splitlines() if BEST_CHECKPOINT in line]
+    assert len(warnings) == 1 and warnings[0].startswith("warning: "), warnings
+    assert "moved it aside" in warnings[0] and "no best checkpoint so far" in warnings[0]
+    assert (run / "checkpoints" / f"{BEST_CHECKPOINT}.corrupt").read_bytes() == good[:-100]
+    assert check_best(run)["env_steps"] == 200  # the resumed checkpoint's evaluation, weighed again
+
+
+def test_best_survives_sigterm_and_resume(tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "paco.cli", "train", *FLAGS, "--steps", "400", "--run-dir", str(run)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and (
+            len(run_checkpoints(run)) < 2 or not best_checkpoint(run).exists()):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode in (143, 0), err.decode()
+    assert best_checkpoint(run).exists()
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert [int(r["env_steps"]) for r in metrics(run)] == [100, 200, 300, 400]
+    check_best(run)
