@@ -40,8 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = (
         "inputs:\n"
         "  checkpoint views (--pca, --heatmap, --video) use --checkpoint, default the newest\n"
-        "  run under checkpoints/; run views (--tables, --curves) use --runs, default the run\n"
-        "  folders of those checkpoints.\n"
+        "  run under checkpoints/, and each run's newest checkpoint (its best.ckpt with --best);\n"
+        "  run views (--tables, --curves) use --runs, default the run folders of those\n"
+        "  checkpoints, and read metrics.csv, so --best does not change them.\n"
         "output folders (without --out):\n"
         "  checkpoint views: RUN/analysis/ in the checkpoint's run folder\n"
         "  run views: analysis/ in the folder that holds all the runs (a sweep folder)\n"
@@ -81,6 +82,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     inputs = parser.add_argument_group("inputs and outputs")
     inputs.add_argument("--checkpoint", type=Path, action="append", default=[], metavar="PATH",
                         help="checkpoint file or run folder (its newest checkpoint); repeatable")
+    inputs.add_argument("--best", action="store_true",
+                        help="checkpoint views draw each run folder's best checkpoint "
+                             "(checkpoints/best.ckpt), not its newest")
     inputs.add_argument("--runs", type=Path, nargs="+", action="extend", default=[], metavar="DIR",
                         help="run folders, or folders holding run folders (a sweep)")
     inputs.add_argument("--out", type=Path, metavar="DIR", help="write everything here")
@@ -126,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
         raise PacoError("--at-steps applies to --tables")
     if args.video_tasks is not None and "video" not in wanted:
         raise PacoError("--video-tasks applies to --video")
+    if args.best and not wanted & {"pca", "heatmap", "video"}:
+        raise PacoError("--best applies to the checkpoint views --pca, --heatmap and --video; "
+                        "--tables and --curves read metrics.csv")
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise PacoError(f"--out {args.out} is a file, not a folder")
     planner = _Planner(args, explicit)
@@ -175,7 +182,7 @@ class _Planner:
         from analysis.loader import load_checkpoints
 
         try:
-            return load_checkpoints(self.args.checkpoint)
+            return load_checkpoints(self.args.checkpoint, best=self.args.best)
         except PacoError as e:
             if self.args.checkpoint:
                 raise
@@ -235,7 +242,7 @@ class _Planner:
         if self.args.video in (None, _NEWEST):
             targets = self.checkpoints({"video"})
         else:
-            targets = load_checkpoints([Path(self.args.video)])
+            targets = load_checkpoints([Path(self.args.video)], best=self.args.best)
         a = self.args
         fmt, size = video.video_format(a.video_format), video.check_size(a.video_size)
         return [_Job(self.checkpoint_out(ck, targets), functools.partial(

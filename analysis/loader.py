@@ -225,15 +225,18 @@ class Checkpoint:
 
     @property
     def label(self) -> str:
-        """Two lines for figure titles: the run folder, and the checkpoint's env steps."""
+        """Two lines for figure titles: the run folder, and the checkpoint's env steps (and
+        whether it is the run's best)."""
         if self.env_steps is None:
             return f"{self.run_dir.name}\n{self.path.name}"
-        return f"{self.run_dir.name}\nat {self.env_steps:,} env steps"
+        best = "best, " if self.policy.selection else ""
+        return f"{self.run_dir.name}\n{best}at {self.env_steps:,} env steps"
 
 
-def load_checkpoints(paths: list[Path]) -> list[Checkpoint]:
-    """Checkpoints from files or run folders; none given means the newest run's newest one."""
-    files = [resolve_checkpoint(p) for p in paths] if paths else [resolve_checkpoint(latest_run())]
+def load_checkpoints(paths: list[Path], best: bool = False) -> list[Checkpoint]:
+    """Checkpoints from files or run folders; none given means the newest run's newest one
+    (with ``best``, each run folder's best one)."""
+    files = [resolve_checkpoint(p, best) for p in paths or [latest_run()]]
     return [Checkpoint(load(file)) for file in unique_paths(files)]
 
 

@@ -28,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                       help="a named task sequence: cw10 is Continual World's CW10 order")
     p.add_argument("--checkpoint", type=Path,
                    help="checkpoint file or run folder (default: newest under checkpoints/)")
+    p.add_argument("--best", action="store_true",
+                   help="start from the run folder's best checkpoint (checkpoints/best.ckpt), "
+                        "not its newest")
     p.add_argument("--out", type=Path,
                    help="new run folder for the extended checkpoint (default: a new folder "
                         "under checkpoints/); must not exist or be empty")
@@ -66,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         grow_groups=args.grow_groups, grow_steps=args.grow_steps, eval_every=args.eval_every,
         eval_episodes=args.eval_episodes, seed=args.seed, progress=not args.no_progress,
     ))
-    file = resolve_checkpoint(args.checkpoint or latest_run())
+    file = resolve_checkpoint(args.checkpoint or latest_run(), best=args.best)
     print(f"checkpoint: {file}", flush=True)
     base = load_base(file)
     if args.sequence:

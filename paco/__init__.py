@@ -14,11 +14,12 @@ except metadata.PackageNotFoundError:  # running from a source tree that is not 
     __version__ = "0.0.0+unknown"
 
 
-def load(path):
-    """Load a checkpoint file, or a run folder's newest checkpoint, as a `paco.policy.Policy`."""
+def load(path, best=False):
+    """Load a checkpoint file, or a run folder's newest checkpoint (with ``best=True``, its
+    best one, ``checkpoints/best.ckpt``), as a `paco.policy.Policy`."""
     from paco.policy import load as _load
 
-    return _load(path)
+    return _load(path, best)
 
 
 __all__ = ["__version__", "load"]

@@ -20,6 +20,9 @@ VARIANTS = ("paco", "maskout", "vanilla", "mtsac")
 EVAL_SEED = 12345
 """Default reset seed of `paco eval`; `paco extend` scores its success tables with it too, so
 ``paco eval --checkpoint OUT --episodes E`` reproduces them."""
+BEST_EVAL_SEED = EVAL_SEED + 500_000
+"""Default seed of the goal draws on which `paco eval` reports a run's best checkpoint (see
+`paco.envs.reseed_goal_draws`): other episodes than those it was chosen on."""
 
 
 @dataclass(frozen=True)

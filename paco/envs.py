@@ -93,6 +93,19 @@ def make_vector_env(tasks: Sequence[str], env: EnvConfig, seed: int) -> gym.vect
     return cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
+def reseed_goal_draws(envs: gym.vector.VectorEnv, seed: int, env_seed: int) -> None:
+    """Make the envs draw their episodes' goals in a new order, chosen by ``seed``.
+
+    Meta-World ignores ``reset(seed=...)``: each reset draws its goal (of the task's 50, with
+    replacement) from the env's own generator, which ``env_seed`` (the run's seed) seeds when
+    the env is made, so every fresh env of a run replays the same draws, the ones its first
+    evaluation in training used. This reseeds that generator from both seeds, so the draws
+    differ from those of every env the run made; the 50 goals stay the same. With fixed goals
+    it changes nothing: every episode has the task's one goal.
+    """
+    envs.call("seed", int(np.random.SeedSequence([seed, env_seed]).generate_state(1)[0]))
+
+
 def make_render_env(task: str, env: EnvConfig, seed: int) -> gym.Env:
     """A single task env that renders RGB frames offscreen (for videos)."""
     return _make_task_env(task, env, seed, render=True)

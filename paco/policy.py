@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from paco.agent import MultiTaskSAC
-from paco.checkpoint import error_summary, read_checkpoint, resolve_checkpoint
+from paco.checkpoint import error_summary, read_checkpoint, resolve_checkpoint, selection_of
 from paco.config import TrainConfig, from_dict
 from paco.envs import ACTION_DIM, ALL_TASKS, OBS_DIM, resolve_task
 from paco.errors import PacoError
@@ -37,9 +37,10 @@ def agent_from_checkpoint(ckpt: dict[str, Any], source: Path | str = "checkpoint
     return agent
 
 
-def load_checkpoint(path: str | Path) -> tuple[dict[str, Any], Path]:
-    """A verified checkpoint dict from a file or a run folder (its newest checkpoint)."""
-    file = resolve_checkpoint(path)
+def load_checkpoint(path: str | Path, best: bool = False) -> tuple[dict[str, Any], Path]:
+    """A verified checkpoint dict from a file or a run folder (its newest checkpoint, or with
+    ``best`` its best one)."""
+    file = resolve_checkpoint(path, best)
     return read_checkpoint(file), file
 
 
@@ -47,13 +48,16 @@ class Policy:
     """A trained multi-task policy: ``act(obs, task)`` for any of its ``tasks``."""
 
     def __init__(self, agent: MultiTaskSAC, tasks: list[str], config: TrainConfig, path: Path,
-                 env_steps: int | None = None):
+                 env_steps: int | None = None, selection: dict[str, Any] | None = None):
         self.agent = agent.eval()
         self.tasks = list(tasks)
         self.config = config
         self.path = path
         self.env_steps = env_steps
         """The env steps (all tasks together) the checkpoint was trained for."""
+        self.selection = selection
+        """For a run's best checkpoint, the training evaluation it was chosen on:
+        ``{"mean_success": ..., "env_steps": ...}``; None for any other checkpoint."""
         self._aliases_noted: set[str] = set()
 
     @property
@@ -95,8 +99,10 @@ class Policy:
         return out[0] if single else out
 
 
-def load(path: str | Path) -> Policy:
-    """Load a checkpoint file, or a run folder's newest checkpoint, as a `Policy`."""
-    ckpt, file = load_checkpoint(path)
+def load(path: str | Path, best: bool = False) -> Policy:
+    """Load a checkpoint file, or a run folder's newest checkpoint (with ``best``, its
+    ``checkpoints/best.ckpt``), as a `Policy`."""
+    ckpt, file = load_checkpoint(path, best)
     agent = agent_from_checkpoint(ckpt, file)
-    return Policy(agent, ckpt["tasks"], from_dict(ckpt["config"]), file, ckpt.get("env_steps"))
+    return Policy(agent, ckpt["tasks"], from_dict(ckpt["config"]), file, ckpt.get("env_steps"),
+                  selection_of(ckpt, file))

@@ -1,9 +1,10 @@
-"""The best checkpoint of a run: kept beside the newest, through kills and resumes (real short
-runs, no mocks)."""
+"""The best checkpoint of a run: kept beside the newest, through kills and resumes, and asked
+for with --best by eval, extend, analyze and paco.load (real short runs, no mocks)."""
 
 from __future__ import annotations
 
 import csv
+import json
 import shutil
 import signal
 import subprocess
@@ -12,9 +13,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
+import paco
+from analysis.loader import load_checkpoints
 from paco.checkpoint import (
     BEST_CHECKPOINT,
     best_checkpoint,
@@ -25,7 +29,9 @@ from paco.checkpoint import (
     run_checkpoints,
 )
 from paco.cli import main
-from paco.config import TrainConfig, preset
+from paco.config import BEST_EVAL_SEED, EVAL_SEED, TrainConfig, preset
+from paco.envs import make_vector_env, reseed_goal_draws
+from paco.errors import PacoError
 from paco.train import is_new_best, read_best, save_best, train
 
 TASKS = ("drawer-close-v3", "reach-v3")
@@ -67,6 +73,12 @@ def check_best(run: Path) -> dict:
         assert kept.keys() == best["agent"].keys()
         assert all(torch.equal(kept[k], best["agent"][k]) for k in kept)
     return best
+
+
+def assert_one_line_error(code: int, err: str, *needles: str) -> None:
+    assert code == 2 and err.count("\n") == 1 and err.startswith("paco "), err
+    for needle in needles:
+        assert needle in err, err
 
 
 @pytest.fixture(scope="module")
@@ -157,3 +169,112 @@ def test_best_survives_sigterm_and_resume(tmp_path):
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0
     assert [int(r["env_steps"]) for r in metrics(run)] == [100, 200, 300, 400]
     check_best(run)
+
+
+def eval_json(capsys, *argv: str) -> tuple[dict, str]:
+    capsys.readouterr()
+    assert main(["eval", *argv, "--json"]) == 0
+    out, err = capsys.readouterr()
+    return json.loads(out), err
+
+
+def test_eval_best_reports_fresh_episodes(history, capsys):
+    best, err = eval_json(capsys, "--checkpoint", str(history), "--best", "--episodes", "1")
+    assert best["checkpoint"] == str(best_checkpoint(history)) and best["seed"] == BEST_EVAL_SEED
+    assert best["chosen_on"] == {"mean_success": 0.5, "env_steps": 200}
+    assert err.count("\n") == 1 and "best checkpoint" in err and "at 200 env steps" in err
+    assert "0.50" in err and "fresh episodes" in err
+    newest, err = eval_json(capsys, "--checkpoint", str(history), "--episodes", "1")
+    assert newest["seed"] == EVAL_SEED and "chosen_on" not in newest and err == ""
+    assert newest["checkpoint"].endswith(checkpoint_name(400))
+    # the file itself is the same checkpoint, and gets the same treatment
+    capsys.readouterr()
+    assert main(["eval", "--checkpoint", str(best_checkpoint(history)), "--episodes", "1",
+                 "--seed", "7"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("best checkpoint: ") and "seeded 7" in out
+    assert f"checkpoint: {best_checkpoint(history)}" in out
+
+
+@pytest.mark.parametrize("goals", ["random", "fixed"])
+def test_reseeded_goal_draws_are_other_episodes(goals):
+    cfg = scenario(400)
+    envs = make_vector_env(TASKS[:1], replace(cfg.env, goals=goals), cfg.seed)
+
+    def resets(reseed: int) -> np.ndarray:
+        reseed_goal_draws(envs, reseed, cfg.seed)
+        return np.stack([envs.reset(seed=[EVAL_SEED])[0] for _ in range(3)])
+
+    plain = np.stack([envs.reset(seed=[EVAL_SEED])[0] for _ in range(3)])  # as any fresh env draws
+    fresh = resets(BEST_EVAL_SEED)
+    assert np.array_equal(fresh, resets(BEST_EVAL_SEED))
+    envs.close()
+    # fixed goals: every episode has the task's one goal, so no seed makes others
+    assert np.array_equal(plain, fresh) == (goals == "fixed")
+
+
+def test_load_best_gives_the_best_checkpoints_actions(history):
+    best = paco.load(history, best=True)
+    direct = paco.load(best_checkpoint(history))
+    newest = paco.load(history)
+    assert best.path == direct.path == best_checkpoint(history) and best.env_steps == 200
+    assert best.selection == direct.selection == {"mean_success": 0.5, "env_steps": 200}
+    assert newest.selection is None and newest.env_steps == 400
+    obs = np.random.default_rng(0).normal(size=(8, 39)).astype(np.float32)
+    for task in TASKS:
+        np.testing.assert_array_equal(best.act(obs, task), direct.act(obs, task))
+        assert not np.array_equal(best.act(obs, task), newest.act(obs, task))
+
+
+def test_best_on_a_run_without_one_or_on_a_file_is_one_line(history, tmp_path, capsys):
+    old = tmp_path / "old"  # as a run trained before paco kept a best checkpoint
+    shutil.copytree(history, old)
+    best_checkpoint(old).unlink()
+    file = str(best_checkpoint(history))
+    for argv in (["eval", "--checkpoint", str(old), "--best"],
+                 ["extend", "--checkpoint", str(old), "--best", "--new-task", "reach-wall-v3"],
+                 ["analyze", "--heatmap", "--checkpoint", str(old), "--best"]):
+        capsys.readouterr()
+        assert_one_line_error(main(argv), capsys.readouterr().err, f"{old} has no {BEST_CHECKPOINT}",
+                              "drop --best")
+    capsys.readouterr()
+    code = main(["eval", "--checkpoint", file, "--best"])
+    assert_one_line_error(code, capsys.readouterr().err, "--best takes a run folder", file)
+    code = main(["analyze", "--tables", "--runs", str(history), "--best"])
+    assert_one_line_error(code, capsys.readouterr().err, "--best applies to")
+    code = main(["eval", "--checkpoint", str(history), "--best", "--seed", "-1"])
+    assert_one_line_error(code, capsys.readouterr().err, "--seed must be >= 0")
+    with pytest.raises(PacoError, match="has no best.ckpt"):
+        paco.load(old, best=True)
+    with pytest.raises(PacoError, match="takes a run folder"):
+        paco.load(file, best=True)
+    only_best = tmp_path / "root" / "r" / "checkpoints"  # best.ckpt alone is no step checkpoint
+    only_best.mkdir(parents=True)
+    shutil.copy(file, only_best)
+    with pytest.raises(PacoError, match="no checkpoints under"):
+        latest_run(tmp_path / "root")
+
+
+def test_extend_best_starts_from_the_best_checkpoint(history, tmp_path, capsys):
+    out = tmp_path / "ext"
+    assert main(["extend", "--checkpoint", str(history), "--best", "--out", str(out),
+                 "--new-task", "reach-wall-v3", "--search-steps", "0", "--grow-groups", "0",
+                 "--eval-episodes", "1", "--no-progress"]) == 0
+    base = str(best_checkpoint(history))
+    assert json.loads((out / "extension.json").read_text())["base_checkpoint"] == base
+    assert json.loads((out / "config.json").read_text())["extended_from"] == base
+    w = read_checkpoint(run_checkpoints(out)[-1])["agent"]["composition"]
+    best = read_checkpoint(best_checkpoint(history))["agent"]["composition"]
+    newest = read_checkpoint(run_checkpoints(history)[-1])["agent"]["composition"]
+    assert torch.equal(w[:2], best) and not torch.equal(best, newest)
+
+
+def test_analyze_best_draws_the_best_checkpoint(history, tmp_path, capsys):
+    capsys.readouterr()
+    assert main(["analyze", "--heatmap", "--checkpoint", str(history), "--best",
+                 "--out", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed == [str(tmp_path / f"heatmap_best.{s}") for s in ("png", "pdf")]
+    (ck,) = load_checkpoints([history], best=True)
+    assert ck.path == best_checkpoint(history) and ck.run_dir == history
+    assert ck.label == f"{history.name}\nbest, at 200 env steps"
