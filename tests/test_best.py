@@ -43,7 +43,7 @@ FLAGS = ["--preset", "smoke", "--tasks", ",".join(TASKS), "--seed", "4", "--eval
 def scenario(total_steps: int) -> TrainConfig:
     """The smoke preset on drawer-close and reach, seed 4, evaluated every 100 env steps on 2
     episodes per task: its mean success goes 0, 0.5, 0, 0, rising then falling. With the
-    buffer saved, a run stopped at an evaluation and resumed is the uninterrupted run."""
+    buffer saved, a run stopped at an evaluation and resumed trains as the uninterrupted run."""
     cfg = preset("smoke")
     return replace(cfg, env=replace(cfg.env, tasks=TASKS), seed=4, eval_every=100,
                    eval_episodes=2, save_buffer=True, total_steps=total_steps)
