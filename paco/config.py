@@ -1,8 +1,8 @@
 """Typed, frozen run configuration, named presets, and TOML / ``key=value`` overrides.
 
-A run is described by one `TrainConfig` that nests an `EnvConfig` and an `AgentConfig`.
-Presets are plain instances; ``--config FILE.toml`` and ``--set env.goals=fixed`` replace
-fields by their dotted names, with the value parsed to the field's type.
+A run is described by one `TrainConfig` that nests an `EnvConfig`, an `AgentConfig` and a
+`LogConfig`. Presets are plain instances; ``--config FILE.toml`` and ``--set env.goals=fixed``
+replace fields by their dotted names, with the value parsed to the field's type.
 """
 
 from __future__ import annotations
@@ -67,6 +67,23 @@ class AgentConfig:
 
 
 @dataclass(frozen=True)
+class LogConfig:
+    """Training curves: TensorBoard event files in ``RUN/tb/`` and, on request, Weights & Biases.
+
+    What is logged changes no result, so a resumed run may change these settings.
+    """
+
+    every: int = 5000
+    """Env steps (all tasks) between points of the training curves; evaluations log at
+    their own steps."""
+    tensorboard: bool = True
+    wandb: bool = False
+    wandb_project: str = "paco"
+    wandb_group: str = ""
+    """W&B run group (``paco sweep`` sets it to the sweep's name); empty for none."""
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One training run."""
 
@@ -86,6 +103,7 @@ class TrainConfig:
     device: str = "auto"
     save_buffer: bool = False
     """Store the replay buffer in checkpoints, so a resumed run continues exactly."""
+    log: LogConfig = field(default_factory=LogConfig)
 
 
 MAX_GROUPS = 1024
@@ -113,6 +131,7 @@ PRESETS: dict[str, TrainConfig] = {
         buffer_size=1000,
         eval_every=200,
         eval_episodes=1,
+        log=LogConfig(every=50),
     ),
 }
 
@@ -169,6 +188,7 @@ def field_docs() -> list[tuple[str, str, str]]:
         ("", TrainConfig, TrainConfig()),
         ("env.", EnvConfig, EnvConfig()),
         ("agent.", AgentConfig, AgentConfig()),
+        ("log.", LogConfig, LogConfig()),
     ):
         hints = typing.get_type_hints(cls)
         for f in dataclasses.fields(cls):
@@ -268,6 +288,7 @@ def validate(config: TrainConfig) -> TrainConfig:
         (1 <= config.eval_every <= 10**12, "eval_every (--eval-every) must be in [1, 1e12]"),
         (1 <= config.eval_episodes <= 10**6, "eval_episodes (--eval-episodes) must be in [1, 1e6]"),
         (0 <= config.seed < 2**32, "seed must be in [0, 2**32)"),
+        (1 <= config.log.every <= 10**12, "log.every (--log-every) must be in [1, 1e12]"),
         (config.device in ("auto", "cpu", "cuda") or config.device.startswith("cuda:"),
          "device must be auto, cpu or cuda"),
     ]
