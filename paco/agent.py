@@ -277,7 +277,9 @@ class MultiTaskSAC(nn.Module):
 
         ``loss_scale`` (T,) multiplies each task's critic loss before the ε test; it is the
         fault-injection hook for stability studies and is None in normal training.
-        Returns detached per-task statistics.
+        Returns detached per-task statistics (T,): the critic and actor losses, α, whether the
+        loss was extreme, the policy's entropy estimate −log π and the critics' mean Q on the
+        batch, and whether w was reset; none of them waits for the device.
         """
         with self._threads_for(batch["obs"]):
             return self._update(batch, loss_scale)
@@ -357,18 +359,21 @@ class MultiTaskSAC(nn.Module):
             self.extreme_streak.add_(1).mul_(extreme)
             torch.maximum(self.longest_extreme_streak, self.extreme_streak,
                            out=self.longest_extreme_streak)
-        if self.resets_extremes:
-            self.reset_extreme_tasks(extreme)
+        reset = self.reset_extreme_tasks(extreme) if self.resets_extremes else torch.zeros_like(extreme)
         return {
             "critic_loss": critic_loss_t,
             "actor_loss": actor_loss_t,
             "alpha": alpha,
             "extreme": extreme,
+            "entropy": -log_prob.detach().mean(1),
+            "q_mean": (0.5 * (q1 + q2)).detach().mean(1),
+            "w_reset": reset,
         }
 
     @torch.no_grad()
-    def reset_extreme_tasks(self, extreme: Tensor) -> None:
-        """Set each extreme task's w to a random convex combination of the healthy tasks' w.
+    def reset_extreme_tasks(self, extreme: Tensor) -> Tensor:
+        """Set each extreme task's w to a random convex combination of the healthy tasks' w;
+        return which tasks were reset (T,).
 
         The reset rows' Adam state restarts as well: no momentum, so old momentum does not
         carry them straight back, and the same mix of the healthy rows' second moments. (A zero
@@ -388,6 +393,7 @@ class MultiTaskSAC(nn.Module):
             state["exp_avg"].masked_fill_(reset, 0.0)
             v = state["exp_avg_sq"]
             v.copy_(torch.where(reset, mix @ v, v))
+        return reset[:, 0]
 
 
 class NumpyActor:

@@ -43,8 +43,10 @@ def test_shapes_and_stats():
     a = agent.act(torch.randn(T, 5, 39), deterministic=True)
     assert a.abs().max() <= 1
     stats = agent.update(make_batch())
-    assert set(stats) == {"critic_loss", "actor_loss", "alpha", "extreme"}
-    assert stats["critic_loss"].shape == (T,) and not stats["extreme"].any()
+    assert set(stats) == {"critic_loss", "actor_loss", "alpha", "extreme", "entropy", "q_mean",
+                          "w_reset"}
+    assert all(v.shape == (T,) for v in stats.values())
+    assert not stats["extreme"].any() and not stats["w_reset"].any()
     torch.testing.assert_close(stats["alpha"], torch.ones(T))  # init_alpha = 1
     assert agent.target_entropy == -4.0
 
@@ -63,12 +65,27 @@ def test_log_prob_matches_torch_distributions():
     torch.testing.assert_close(log_prob, expected)
 
 
+def test_entropy_and_q_mean_are_batch_means_of_the_networks_the_update_starts_from():
+    agent, batch = make_agent(), make_batch()
+    before = make_agent()  # the same weights: same seed
+    torch.manual_seed(7)
+    stats = agent.update(batch)
+    with torch.no_grad():
+        q1, q2 = before.critic(batch["obs"], batch["action"], before.composition)
+        torch.manual_seed(7)
+        before.actor.sample(batch["next_obs"], before.composition)  # the target's draw first
+        _, log_prob = before.actor.sample(batch["obs"], before.composition)
+    torch.testing.assert_close(stats["q_mean"], (0.5 * (q1 + q2)).mean(1))
+    torch.testing.assert_close(stats["entropy"], -log_prob.mean(1))
+
+
 @pytest.mark.parametrize("variant", ["paco", "maskout"])
 def test_extreme_task_gets_exactly_zero_gradient(variant):
     agent = make_agent(variant)
     w_before = agent.composition.detach().clone()
     stats = agent.update(make_batch(), loss_scale=huge_loss_on(1))
     assert stats["extreme"].tolist() == [False, True, False]
+    assert stats["w_reset"].tolist() == [False, variant == "paco", False]
     assert agent.extreme_counts.tolist() == [0, 1, 0]
     grad = agent.composition.grad
     assert torch.equal(grad[1], torch.zeros(K))
@@ -174,8 +191,8 @@ def test_tasks_start_identical():
 def test_reset_with_no_healthy_task_leaves_w():
     agent = make_agent("paco")
     w = agent.composition.detach().clone()
-    agent.reset_extreme_tasks(torch.ones(T, dtype=torch.bool))
-    assert torch.equal(agent.composition.detach(), w)
+    reset = agent.reset_extreme_tasks(torch.ones(T, dtype=torch.bool))
+    assert torch.equal(agent.composition.detach(), w) and not reset.any()
 
 
 def test_nan_loss_counts_as_extreme_and_stays_out_of_parameters():
