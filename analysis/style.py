@@ -30,9 +30,6 @@ OKABE_ITO = (
 MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 """One marker per colour, so lines stay apart in greyscale too."""
 
-DIVERGING = "RdBu_r"
-"""For signed values around 0 (compositional vectors): blue < 0 < red."""
-
 SEQUENTIAL = "cividis"
 """For success rates: perceptually uniform and colour-blind safe."""
 

@@ -55,7 +55,14 @@ def evaluate(
     policy: PolicyFn, envs: gym.vector.VectorEnv, episodes: int, seed: int
 ) -> np.ndarray:
     """Success fraction per task, in [0, 1], over ``episodes`` episodes each."""
-    return rollouts(policy, envs, episodes, [seed + i for i in range(envs.num_envs)]).success
+    return evaluate_rollouts(policy, envs, episodes, seed).success
+
+
+def evaluate_rollouts(
+    policy: PolicyFn, envs: gym.vector.VectorEnv, episodes: int, seed: int
+) -> Rollouts:
+    """`evaluate`'s episodes, with their mean return per task too (the training curves log it)."""
+    return rollouts(policy, envs, episodes, [seed + i for i in range(envs.num_envs)])
 
 
 def format_table(tasks: list[str], success: np.ndarray) -> str:
