@@ -16,7 +16,8 @@ Cases, each at ``paper`` size (MT10: 10 tasks × 128, hidden [400, 400, 400], K 
   ``ratio`` = raw time / trainer time, the share of raw throughput the trainer keeps;
   ``ratio_mtsac`` is the same with a Multi-Task SAC actor, for comparison.
 - ``train``: short real runs of the size's preset; env steps/s and the share of wall time in
-  each phase of the loop. ``ratio`` = trainer env steps/s / raw env steps/s.
+  each phase of the loop (``log``: the training curves). ``ratio`` = trainer env steps/s /
+  raw env steps/s. ``--no-tensorboard`` runs them without TensorBoard logging.
 
 The sides of a case run in one process, alternating (ABAB, then BABA) after a warm-up. Each
 round times a block of iterations per side; a case reports per-side medians over the rounds,
@@ -94,6 +95,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: a fresh agent aged as training ages it)")
     parser.add_argument("--vector-strategy", choices=["sync", "async"],
                         help="collect and train: sync or async vector envs (default: preset's)")
+    parser.add_argument("--no-tensorboard", action="store_true",
+                        help="train: run without the TensorBoard training curves")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -431,6 +434,7 @@ def _bench_train(args: argparse.Namespace, device: torch.device) -> dict[str, An
         eval_every=(explore + learn) * tasks,
         eval_episodes=1,
         device=str(device),
+        log=replace(base.log, tensorboard=not args.no_tensorboard),
     )
     raw_seconds: list[float] = []
     runs: list[dict[str, Any]] = []
@@ -455,7 +459,8 @@ def _bench_train(args: argparse.Namespace, device: torch.device) -> dict[str, An
         "ratio": paired_ratio(raw_seconds, loop_per_vstep),
         "ratio_definition": "ratio = trainer env steps/s (whole loop) / raw env steps/s",
         "shape": {"tasks": tasks, "exploration_vsteps": explore, "learning_vsteps": learn,
-                  "eval_episodes": 1, "preset": SIZES[args.size]},
+                  "eval_episodes": 1, "preset": SIZES[args.size],
+                  "tensorboard": cfg.log.tensorboard, "log_every": cfg.log.every},
         "env_steps_per_s": steps_per_s,
         "raw_env_steps_per_s": raw_per_s,
         "share": share,
@@ -483,15 +488,16 @@ def _projected_hours(base: TrainConfig, runs: list[dict[str, Any]], explore: int
                      learn: int) -> float:
     """The preset's full run, from the short runs' median cost of each phase.
 
-    Per vector step: env, store and loop overhead in every step, act, sample and update in
-    learning steps; evaluation per evaluated episode step (one episode per short run).
+    Per vector step: env, store, the training curves' points (at the short run's own rate,
+    which is at least one point a run) and loop overhead in every step, act, sample and update
+    in learning steps; evaluation per evaluated episode step (one episode per short run).
     """
     tasks = _num_tasks(base)
 
     def med(phase: str) -> float:
         return statistics.median(run["timings"].get(phase, 0.0) for run in runs)
 
-    every = (med("env") + med("store") + med("other")) / (explore + learn)
+    every = (med("env") + med("store") + med("log") + med("other")) / (explore + learn)
     learning = (med("act") + med("sample") + med("update")) / learn
     eval_step = med("eval") / base.env.episode_length
     total = -(-base.total_steps // tasks)

@@ -83,6 +83,14 @@ def add_train_options(p: argparse._ActionsContainer, *,
     add("--eval-episodes", type=count, help="evaluation episodes per task")
     add("--save-buffer", action="store_true",
         help="store the replay buffer in checkpoints (exact resume, larger files)")
+    add("--log-every", type=count, help="env steps between points of the training curves")
+    add("--no-tensorboard", action="store_true",
+        help="write no TensorBoard event files (RUN/tb/, on by default)")
+    add("--wandb", action="store_true",
+        help="log the training curves to Weights & Biases too (pip install -e '.[wandb]'; "
+             "WANDB_MODE=offline works without network)")
+    add("--wandb-project", help="W&B project (default: paco)")
+    add("--wandb-group", help="W&B run group (paco sweep: the sweep's name)")
     add("--run-dir", type=Path, help="run folder (default: checkpoints/<run name>)")
     add("--resume", type=Path, metavar="RUN_DIR", help="continue a stopped run")
     add("--overwrite", action="store_true", help="replace an existing --run-dir")
@@ -153,9 +161,16 @@ def train_config_from_args(args: argparse.Namespace, base=None):
         "env.episode_length": args.episode_length,
         "eval_every": args.eval_every,
         "eval_episodes": args.eval_episodes,
+        "log.every": args.log_every,
+        "log.wandb_project": args.wandb_project,
+        "log.wandb_group": args.wandb_group,
     }
     if args.save_buffer:
         flags["save_buffer"] = True
+    if args.no_tensorboard:
+        flags["log.tensorboard"] = False
+    if args.wandb:
+        flags["log.wandb"] = True
     if args.tasks is not None:
         flags["env.tasks"] = [t for t in args.tasks.split(",") if t.strip()]
         if not flags["env.tasks"]:
@@ -192,10 +207,12 @@ def parse_fault(text: str | None, tasks: list[str]):
 
 
 def resumed_config(args: argparse.Namespace, saved):
-    """The saved config of a run to resume, with ``--steps`` if given.
+    """The saved config of a run to resume, with ``--steps`` and the logging options if given.
 
     A resumed run keeps its config, so other options must describe the same run (``paco
     sweep`` repeats a trial's options when it resumes it); one that changes it is an error.
+    What is logged (``log.*``: --log-every, --no-tensorboard, --wandb...) changes no result,
+    so it may change.
     """
     from dataclasses import replace
 
@@ -204,11 +221,13 @@ def resumed_config(args: argparse.Namespace, saved):
     asked = train_config_from_args(args, base=None if args.preset else saved)
     old, new = flatten(to_dict(saved)), flatten(to_dict(asked))
     changed = [f"{k} (the run has {old.get(k)!r})" for k in new
-               if new[k] != old.get(k) and not (k == "total_steps" and args.steps is not None)]
+               if new[k] != old.get(k) and not k.startswith("log.")
+               and not (k == "total_steps" and args.steps is not None)]
     if changed:
         raise PacoError("a resumed run keeps its config, and the options given change "
                         f"{', '.join(changed)}; drop them (only --steps may change its length)")
-    return saved if args.steps is None else validate(replace(saved, total_steps=args.steps))
+    steps = saved.total_steps if args.steps is None else args.steps
+    return validate(replace(saved, total_steps=steps, log=asked.log))
 
 
 def run_train(args: argparse.Namespace) -> int:

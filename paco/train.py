@@ -2,7 +2,8 @@
 
 A run folder holds ``config.json`` (full config, versions, Meta-World settings, seed),
 ``metrics.csv`` (one row per evaluation), ``checkpoints/step_<env steps>.ckpt`` (the newest
-few) and ``checkpoints/best.ckpt`` (the best evaluation so far).
+few), ``checkpoints/best.ckpt`` (the best evaluation so far) and ``tb/`` (the training curves,
+TensorBoard event files; see `paco.logger`).
 """
 
 from __future__ import annotations
@@ -56,12 +57,15 @@ from paco.envs import (
     true_next_obs,
 )
 from paco.errors import PacoError
-from paco.evaluate import evaluate
+from paco.evaluate import Rollouts, evaluate_rollouts
+from paco.figures import composition_image
+from paco.logger import RunLogger, check_wandb, new_wandb_id, run_logger
 from paco.policy import agent_from_checkpoint
 
 KEEP_CHECKPOINTS = 3
-PHASES = ("act", "env", "store", "sample", "update", "eval", "other")
-"""The phases of the training loop that `PhaseClock` times."""
+PHASES = ("act", "env", "store", "sample", "update", "log", "eval", "other")
+"""The phases of the training loop that `PhaseClock` times (``log``: the training curves, each
+update's statistics summed and each point sent)."""
 EVAL_SEED_OFFSET = 1_000_003
 
 
@@ -219,15 +223,22 @@ def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
         raise PacoError(f"cannot create run folder {run_dir}: {e.strerror}") from None
 
 
-def write_run_config(run_dir: Path, config: TrainConfig, tasks: list[str], device: object) -> None:
-    """``config.json``: the full config, versions, Meta-World settings; resumes are appended."""
+def write_run_config(run_dir: Path, config: TrainConfig, tasks: list[str],
+                     device: object) -> dict[str, Any]:
+    """``config.json``: the full config, versions, Meta-World settings; resumes are appended.
+    A run that logs to W&B keeps the id of its W&B run there. Returns what it wrote."""
     path = run_dir / CONFIG_FILE
     now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     old = json.loads(path.read_text()) if path.exists() else {}
-    atomic_write_json(path, run_record(config, tasks, device) | {
+    record = run_record(config, tasks, device) | {
         "created": old.get("created", now),
         "resumed": old.get("resumed", []) + ([now] if old else []),
-    })
+    }
+    wandb_id = old.get("wandb_run_id") or (new_wandb_id() if config.log.wandb else None)
+    if wandb_id:
+        record["wandb_run_id"] = wandb_id
+    atomic_write_json(path, record)
+    return record
 
 
 def run_record(config: TrainConfig, tasks: list[str], device: object) -> dict[str, Any]:
@@ -358,17 +369,21 @@ def train(
     `PhaseClock`, which then synchronises a GPU at each phase).
 
     On resume, ``config`` may be None (use the run's saved config) or the saved config with
-    a larger ``total_steps``, to train a finished run further.
+    a larger ``total_steps``, to train a finished run further, and other logging settings
+    (``config.log``).
     """
     run_dir = Path(run_dir)
     if resume:
         saved = read_run_config(run_dir)
-        if config is not None and replace(config, total_steps=0) != replace(saved, total_steps=0):
+        if config is not None and (replace(config, total_steps=0, log=saved.log)
+                                   != replace(saved, total_steps=0)):
             raise PacoError("a resumed run keeps its config; only --steps may change")
         config = config or saved
     if config is None:
         raise PacoError("train() needs a config for a new run")
     config = validate(config)
+    if config.log.wandb:
+        check_wandb()
     tasks = list(task_list(config.env))
     num_tasks = len(tasks)
     device = resolve_device(config.device)  # before the run folder: a bad device leaves none
@@ -412,7 +427,8 @@ def train(
     best = read_best(run_dir) if resume else None
     if ckpt is not None:
         best = _weigh_resumed(run_dir, ckpt, metrics.rows, best)
-    write_run_config(run_dir, config, tasks, device)
+    record = write_run_config(run_dir, config, tasks, device)
+    logger = run_logger(run_dir, config.log, record, resume_step=env_steps if resume else None)
     agent.to(device)
 
     envs = make_vector_env(tasks, config.env, config.seed)
@@ -463,7 +479,8 @@ def train(
 
     clock = PhaseClock(sync=timings is not None and device.type == "cuda")
     interval = _IntervalClock(clock, env_steps)
-    with _StopFlag() as stop, one_blas_thread():
+    curves = _Curves(logger, tasks, device, _IntervalClock(clock, env_steps))
+    with _StopFlag() as stop, one_blas_thread(), logger:
         while vstep < total_vsteps and stop.signum is None:
             if (vstep + 1) % config.env.episode_length == 0:
                 pre_reset_env_rng = env_rng_state(envs)  # this step ends every episode
@@ -490,23 +507,32 @@ def train(
                     scale[fault_index] = fault.scale
                 batch = buffer.sample(per_task_batch)
                 clock.mark("sample")
-                stats.add_update(agent.update(batch, loss_scale=scale))
+                update = agent.update(batch, loss_scale=scale)
+                stats.add_update(update)
                 updates += 1
                 clock.mark("update")
+                curves.add(update)
+                clock.mark("log")
             bar.update(num_tasks)
-            if env_steps // config.eval_every > (env_steps - num_tasks) // config.eval_every \
-                    or vstep == total_vsteps:
+            if logger.enabled and (_crossed(env_steps, num_tasks, config.log.every)
+                                   or vstep == total_vsteps):
+                clock.mark("other")
+                curves.point(env_steps)
+                clock.mark("log")
+            if _crossed(env_steps, num_tasks, config.eval_every) or vstep == total_vsteps:
                 clock.mark("other")
                 bad = first_non_finite({"agent": agent.state_dict()})
                 if bad:  # this update diverged: its actions must not reach MuJoCo
                     raise diverged(f"{bad} is NaN or Inf")
-                success = evaluate(agent.eval_actions, eval_envs, config.eval_episodes,
-                                   EVAL_SEED_OFFSET + config.seed * 7919 + vstep)
+                rollouts = evaluate_rollouts(agent.eval_actions, eval_envs, config.eval_episodes,
+                                             EVAL_SEED_OFFSET + config.seed * 7919 + vstep)
+                success = rollouts.success
                 elapsed = time.time() - start
                 row = stats.row(env_steps, updates, tasks, success, agent,
                                 (env_steps - timer_steps) / max(elapsed, 1e-9))
                 metrics.append(row | interval.row(env_steps))
                 _log_extremes(run_dir, row, tasks, config.agent.variant)
+                curves.evaluation(env_steps, rollouts, agent)  # flushed before the checkpoint
                 checkpoint(row["mean_success"])  # as metrics.csv has it, rounded
                 result.success = success
                 last_success = float(success.mean())
@@ -514,6 +540,7 @@ def train(
                 clock.mark("eval")
             clock.mark("other")
         if stop.signum is not None:
+            logger.flush()
             checkpoint()
             result.stopped_by_signal = stop.signum
     bar.close()
@@ -552,21 +579,93 @@ class PhaseClock:
 class _IntervalClock:
     """What ``metrics.csv`` says of the interval since the previous evaluation: env steps/s
     over its training, the seconds of each training phase (evaluations and checkpoints left
-    out), and the process's peak memory, so that a run which slows down shows where and when."""
+    out), and the process's peak memory, so that a run which slows down shows where and when.
+    The training curves keep one of their own, for the interval since their last point."""
 
     def __init__(self, clock: PhaseClock, env_steps: int) -> None:
         self.clock = clock
         self.env_steps = env_steps
         self.totals = dict(clock.totals)
 
-    def row(self, env_steps: int) -> dict[str, Any]:
+    def take(self, env_steps: int) -> tuple[float, dict[str, float]]:
+        """Env steps per second of training time since the previous take, and the seconds of
+        each training phase; the next interval starts here."""
         spent = {p: self.clock.totals[p] - self.totals[p] for p in PHASES if p != "eval"}
-        row: dict[str, Any] = {"interval_steps_per_s": round(
-            (env_steps - self.env_steps) / max(sum(spent.values()), 1e-9), 2)}
+        speed = (env_steps - self.env_steps) / max(sum(spent.values()), 1e-9)
+        self.env_steps, self.totals = env_steps, dict(self.clock.totals)
+        return speed, spent
+
+    def row(self, env_steps: int) -> dict[str, Any]:
+        speed, spent = self.take(env_steps)
+        row: dict[str, Any] = {"interval_steps_per_s": round(speed, 2)}
         row |= {f"seconds_{p}": round(v, 3) for p, v in spent.items()}
         row["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-        self.env_steps, self.totals = env_steps, dict(self.clock.totals)
         return row
+
+
+def _crossed(env_steps: int, step_size: int, every: int) -> bool:
+    """Whether the vector step that just ended, ``step_size`` env steps, crossed a multiple of
+    ``every``."""
+    return env_steps // every > (env_steps - step_size) // every
+
+
+CURVE_STATS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "extreme", "w_reset")
+"""The update statistics (`MultiTaskSAC.update`) that the training curves show per task, as
+means over the updates since the previous point; the last two as counts."""
+COUNTED = ("extreme", "w_reset")
+
+
+class _Curves:
+    """The training curves of a run, sent to its `RunLogger`: update statistics summed on the
+    device between points and read once at each point, every evaluation's success and return,
+    and W. With no sink, nothing is summed or drawn."""
+
+    def __init__(self, logger: RunLogger, tasks: list[str], device: torch.device,
+                 interval: _IntervalClock) -> None:
+        self.logger = logger
+        self.tasks = tasks
+        self.interval = interval
+        self.sums = torch.zeros(len(CURVE_STATS), len(tasks), device=device)
+        self.n = 0
+
+    def add(self, stats: dict[str, torch.Tensor]) -> None:
+        """One update's statistics (no host sync); NaN and Inf count as 0, as in metrics.csv."""
+        if self.logger.enabled:
+            row = torch.stack([stats[k].float() for k in CURVE_STATS])
+            self.sums += torch.nan_to_num(row, nan=0.0, posinf=0.0, neginf=0.0)
+            self.n += 1
+
+    def point(self, env_steps: int) -> None:
+        """One point of every curve: the statistics since the previous point, the env steps
+        per second of training time and the mean time of an update (launch time on a GPU)."""
+        speed, spent = self.interval.take(env_steps)
+        values = {"perf/env_steps_per_s": speed}
+        if self.n:
+            values["perf/update_ms"] = 1e3 * spent["update"] / self.n
+            for name, sums in zip(CURVE_STATS, self.sums.cpu().numpy(), strict=True):
+                per_task = sums if name in COUNTED else sums / self.n
+                values |= {f"{name}/{t}": float(v) for t, v in zip(self.tasks, per_task, strict=True)}
+            self.sums.zero_()
+            self.n = 0
+        self.logger.scalars(env_steps, values)
+
+    def evaluation(self, env_steps: int, rollouts: Rollouts, agent: MultiTaskSAC) -> None:
+        """An evaluation's success and return per task and their means, W as a picture and
+        each task's w as a histogram; then everything is flushed."""
+        if not self.logger.enabled:
+            return
+        values = {"success/mean": float(rollouts.success.mean()),
+                  "return/mean": float(rollouts.mean_return.mean())}
+        for t, s, r in zip(self.tasks, rollouts.success, rollouts.mean_return, strict=True):
+            values |= {f"success/{t}": float(s), f"return/{t}": float(r)}
+        self.logger.scalars(env_steps, values)
+        if agent.cfg.variant != "mtsac":  # mtsac's W is the fixed identity
+            w = agent.composition.detach().cpu().numpy()
+            self.logger.image("W", env_steps,
+                              composition_image(self.tasks, w, f"W at {env_steps} env steps"))
+            for t, row in zip(self.tasks, w, strict=True):
+                self.logger.histogram(f"w/{t}", env_steps, row)
+        self.logger.flush()
 
 
 def _log_extremes(run_dir: Path, row: dict[str, Any], tasks: list[str], variant: str) -> None:

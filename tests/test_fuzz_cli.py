@@ -39,7 +39,7 @@ def assert_clean_failure(code: int, err: str, root: Path) -> None:
 @FUZZ
 @given(
     flag=st.sampled_from(["--steps", "--eval-every", "--eval-episodes", "--episode-length",
-                          "--seed"]),
+                          "--seed", "--log-every"]),
     value=st.one_of(negative, absurd, not_a_number),
 )
 def test_train_rejects_bad_numbers(tmp_path, flag, value):

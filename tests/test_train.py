@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import paco
 from paco.checkpoint import read_checkpoint, run_checkpoints
@@ -94,6 +95,12 @@ def test_interrupted_run_resumes_without_lost_or_duplicated_rows(tmp_path):
     assert steps == list(range(200, 1201, 200))
     assert read_checkpoint(run_checkpoints(run)[-1])["env_steps"] == 1200
     assert len(json.loads((run / "config.json").read_text())["resumed"]) == 1
+    curves = EventAccumulator(str(run / "tb"))  # the training curves go on, each step once
+    curves.Reload()
+    assert [e.step for e in curves.Scalars("success/mean")] == steps
+    for tag in curves.Tags()["scalars"]:
+        tag_steps = [e.step for e in curves.Scalars(tag)]
+        assert tag_steps == sorted(set(tag_steps)) and tag_steps[-1] == 1200, tag
 
 
 def test_finished_run_can_be_trained_further(tmp_path, smoke_run):
