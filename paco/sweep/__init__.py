@@ -107,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
         given = train_argv(args)
         out = args.out or Path("checkpoints") / (
             f"sweep-{args.recipe or args.preset or 'paper'}-{time.strftime('%Y%m%d-%H%M%S')}")
+        if args.wandb and args.wandb_group is None:  # one W&B group per sweep
+            given += ["--wandb-group", out.resolve().name]
         sweep = new_sweep(out, given, args.recipe, args.scale, args.variant, args.seeds,
                           _train_parser())
     if all(t.state == "done" for t in sweep.trials):
@@ -136,6 +138,10 @@ def _check_options(args: argparse.Namespace) -> None:
         raise PacoError("--max-retries must be >= 0")
     if args.local_serial and args.address:
         raise PacoError("--address joins a Ray cluster; it cannot go with --local-serial")
+    if args.wandb:
+        from paco.logger import check_wandb
+
+        check_wandb()
     if args.scale is not None and not args.recipe and not args.resume:
         raise PacoError("--scale shrinks a --recipe; without one, set --steps and --eval-every")
     if args.resume:
