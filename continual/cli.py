@@ -57,6 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a from-scratch single-task `paco train` run of a new task, for forward "
                         "transfer (repeatable, one per task)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--no-tensorboard", action="store_true",
+                   help="write no TensorBoard event files (OUT/tb/: the stages' curves)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -69,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         search=args.search, search_steps=args.search_steps, threshold=args.threshold,
         grow_groups=args.grow_groups, grow_steps=args.grow_steps, eval_every=args.eval_every,
         eval_episodes=args.eval_episodes, seed=args.seed, progress=not args.no_progress,
+        tensorboard=not args.no_tensorboard,
     ))
     file = resolve_checkpoint(args.checkpoint or latest_run(), best=args.best)
     print(f"checkpoint: {file}", flush=True)

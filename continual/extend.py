@@ -5,7 +5,11 @@ The old checkpoint is only read. The result is a new run folder that ``paco.load
 
 - ``config.json``: as ``paco train`` writes it, for the old tasks plus the new ones;
 - ``checkpoints/step_<n>.ckpt``: the extended agent after the latest stage;
-- ``extension.json``: every stage's decision, curves and checks, and the forgetting matrix.
+- ``extension.json``: every stage's decision, curves and checks, and the forgetting matrix;
+- ``tb/``: the same curves as TensorBoard event files, written while the stages run, on the
+  axis of the checkpoint's env steps: each stage's search and growth curves
+  (``search_success/TASK``, ``growth_return/TASK``, ...), and every task's success after each
+  stage (``success/TASK``, ``success/mean``) with K (``groups/K``).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from tqdm import tqdm
 from continual.options import ExtendOptions
 from continual.report import Curve, forward_transfer
 from continual.sac import TaskLearner
-from continual.scoring import Scorer
+from continual.scoring import PointHook, Scorer
 from continual.stage import StageOutcome, learn_task
 from paco.agent import MultiTaskSAC
 from paco.checkpoint import (
@@ -35,10 +39,11 @@ from paco.checkpoint import (
     run_dir_of,
     save_checkpoint,
 )
-from paco.config import EVAL_SEED, TrainConfig, from_dict
+from paco.config import EVAL_SEED, LogConfig, TrainConfig, from_dict
 from paco.envs import make_vector_env, resolve_tasks, short_name
 from paco.errors import PacoError
 from paco.evaluate import evaluate
+from paco.logger import RunLogger, run_logger
 from paco.policy import agent_from_checkpoint, load_checkpoint
 from paco.train import checkpoint_payload, run_record, seed_everything
 
@@ -245,9 +250,26 @@ def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base: Ba
     atomic_write_json(out / EXTENSION_FILE, record)
 
 
+def _log_success(logger: RunLogger, env_steps: int, tasks: list[str], success: np.ndarray,
+                 groups: int) -> None:
+    """Every task's success after a stage (the base's at the start), their mean, and K."""
+    values = {f"success/{t}": float(s) for t, s in zip(tasks, success, strict=True)}
+    logger.scalars(env_steps, values | {"success/mean": float(success.mean()),
+                                        "groups/K": float(groups)})
+    logger.flush()
+
+
+def _curve_logger(logger: RunLogger, task: str, start: int) -> PointHook:
+    """Log a stage's curve points, their steps counted from ``start``, the env steps before it."""
+    def on_point(phase: str, point: dict[str, Any]) -> None:
+        logger.scalars(start + point["steps"], {f"{phase}_success/{task}": point["success"],
+                                                f"{phase}_return/{task}": point["return"]})
+    return on_point
+
+
 def _learn_stage(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], task: str,
-                 opts: ExtendOptions, index: int, count: int,
-                 sizes: tuple[int, int, int]) -> tuple[StageOutcome, int]:
+                 opts: ExtendOptions, index: int, count: int, sizes: tuple[int, int, int],
+                 on_point: PointHook) -> tuple[StageOutcome, int]:
     """Run `learn_task` with its scorer, SAC envs and progress bar, and close them after.
 
     Returns the outcome and the env steps spent on evaluations (CMA-ES rollouts are the
@@ -269,7 +291,7 @@ def _learn_stage(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], tas
     bar.desc = label  # a disabled bar drops it; the phase lines are prefixed with it
     try:
         outcome = learn_task(agent, tasks, replace(opts, seed=opts.seed + index), scorer,
-                             make_learner, bar)
+                             make_learner, bar, on_point)
     finally:
         bar.total = bar.n  # a search that ends early ends the bar at 100%
         bar.close()
@@ -288,6 +310,13 @@ def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
     """
     references = references or {}
     prepare_out(out, base)
+    with run_logger(out, LogConfig(tensorboard=opts.tensorboard)) as logger:
+        return _extend(base, new_tasks, out, opts, references, logger)
+
+
+def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
+            references: dict[str, Curve], logger: RunLogger) -> dict[str, Any]:
+    """`extend`'s stages, logging their curves to ``logger``."""
     np_rng = seed_everything(opts.seed)
     agent, config, tasks = base.agent, base.config, base.tasks
     episodes = opts.eval_episodes or config.eval_episodes
@@ -309,11 +338,13 @@ def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         "report": str(out / EXTENSION_FILE),
     }
     env_steps, updates = int(base.ckpt["env_steps"]), int(base.ckpt["updates"])
+    _log_success(logger, env_steps, tasks, success, int(agent.composition.shape[1]))
     for i, task in enumerate(new_tasks):
         start = time.time()
         k_before = int(agent.composition.shape[1])
         outcome, eval_steps = _learn_stage(agent, config, tasks, task, opts, i, len(new_tasks),
-                                           (capacity, batch, budget))
+                                           (capacity, batch, budget),
+                                           _curve_logger(logger, task, env_steps))
 
         new_config = replace(config, env=replace(config.env, tasks=tuple(tasks + [task])),
                              agent=outcome.agent.cfg)
@@ -334,6 +365,7 @@ def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         env_steps, updates = env_steps + outcome.steps, updates + outcome.updates
         agent, config, tasks, success, probe = (outcome.agent, new_config, tasks + [task],
                                                 after, next_probe)
+        _log_success(logger, env_steps, tasks, success, int(agent.composition.shape[1]))
         payload = checkpoint_payload(agent, config, list(config.env.tasks), env_steps, updates,
                                      np_rng)
         _write_run(out, payload, config, base, record)

@@ -40,6 +40,8 @@ class ExtendOptions:
     """Episodes per score and per success table (None: the checkpoint's eval_episodes)."""
     seed: int = 0
     progress: bool = True
+    tensorboard: bool = True
+    """Log each stage's curves as TensorBoard event files in ``OUT/tb/``."""
 
 
 def validate(o: ExtendOptions) -> ExtendOptions:

@@ -7,6 +7,7 @@ candidates, CMA-ES generations and SAC evaluations.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,6 +50,11 @@ def best_index(scores: list[Score]) -> int:
 def curve_point(steps: int, score: Score, w: Tensor) -> dict[str, Any]:
     """One point of a search or growth curve, as stored in extension.json."""
     return {"steps": steps, **score.as_dict(), "w": w.tolist()}
+
+
+PointHook = Callable[[str, dict[str, Any]], None]
+"""Called with the phase (``search`` or ``growth``) and each `curve_point` as it is made, so
+that ``paco extend`` logs its curves while a stage runs."""
 
 
 def reaches(success: float, threshold: float) -> bool:

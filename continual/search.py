@@ -21,7 +21,7 @@ from tqdm import tqdm
 from continual.options import ExtendOptions
 from continual.progress import evaluation, masked_note, phase
 from continual.sac import TaskLearner, task_view
-from continual.scoring import Score, Scorer, best_index, curve_point, reaches
+from continual.scoring import PointHook, Score, Scorer, best_index, curve_point, reaches
 from paco.agent import Actor, MultiTaskSAC, TwinCritic
 from paco.checkpoint import first_non_finite
 
@@ -61,9 +61,9 @@ def candidates(agent: MultiTaskSAC, tasks: list[str]) -> tuple[list[str], Tensor
 
 
 def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: Scorer,
-           make_learner: Callable[[], TaskLearner], bar: tqdm) -> SearchResult:
+           make_learner: Callable[[], TaskLearner], bar: tqdm, on_point: PointHook) -> SearchResult:
     """Score the candidates, then search from the best of them unless it already reaches
-    the threshold (or ``search_steps`` is 0)."""
+    the threshold (or ``search_steps`` is 0); each point of its curve goes to ``on_point``."""
     actor = copy.deepcopy(agent.actor).requires_grad_(False)  # Φ stays as it is
     names, ws, log_alphas = candidates(agent, tasks)
     scores = scorer(actor, ws)
@@ -75,15 +75,16 @@ def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: S
                     for i, (n, s, w) in enumerate(zip(names, scores, ws, strict=True))],
         curve=[curve_point(0, scores[best], ws[best])],
     )
+    on_point("search", result.curve[0])
     phase(bar, f"candidates scored: best is {names[best]}, success {result.score.success:.2f}, "
                f"return {result.score.ret:.1f}")
     if reaches(result.score.success, opts.threshold) or opts.search_steps == 0:
         return result
     phase(bar, f"{opts.search} search started ({opts.search_steps} env steps at most)")
     if opts.search == "gradient":
-        _gradient(agent, result, opts, scorer, make_learner(), bar)
+        _gradient(agent, result, opts, scorer, make_learner(), bar, on_point)
     else:
-        _cmaes(agent, result, opts, scorer, bar)
+        _cmaes(agent, result, opts, scorer, bar, on_point)
     assert not any(p.requires_grad for p in actor.parameters()), "Φ was unfrozen"
     phase(bar, f"search finished after {result.steps} env steps: best success "
                f"{result.score.success:.2f}, return {result.score.ret:.1f}"
@@ -93,7 +94,7 @@ def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: S
 
 
 def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, scorer: Scorer,
-              learner: TaskLearner, bar: tqdm) -> None:
+              learner: TaskLearner, bar: tqdm, on_point: PointHook) -> None:
     """SAC on the new task: the actor trains w_new only; the critic is a trainable copy."""
     critic = copy.deepcopy(agent.critic)
     view = task_view(agent.cfg, result.actor, critic, result.w, result.log_alpha)
@@ -105,6 +106,7 @@ def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, sc
         w = view.composition.detach()[0].clone()
         score = scorer(result.actor, w[None])[0]
         result.curve.append(curve_point(step, score, w))
+        on_point("search", result.curve[-1])
         result.improve(w, score)
         evaluation(bar, f"search step {step}: success {score.success:.2f}, "
                         f"best {result.score.success:.2f}")
@@ -131,7 +133,7 @@ def _ranks(scores: list[Score]) -> list[float]:
 
 
 def _cmaes(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, scorer: Scorer,
-           bar: tqdm) -> None:
+           bar: tqdm, on_point: PointHook) -> None:
     """CMA-ES over w_new from the best candidate; one generation costs popsize rollouts of
     ``eval_episodes`` episodes, and no generation starts that would overrun the budget."""
     import cma
@@ -151,6 +153,7 @@ def _cmaes(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, score
         result.stats["generations"] += 1
         best = best_index(scores)
         result.curve.append(curve_point(result.steps, scores[best], ws[best]))
+        on_point("search", result.curve[-1])
         result.improve(ws[best], scores[best])
         bar.update(scorer.env_steps - before)
         evaluation(bar, f"cmaes generation {result.stats['generations']} ({result.steps} steps): "

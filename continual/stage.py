@@ -23,7 +23,7 @@ from continual.growth import freeze_old_groups, grow, old_groups_equal, with_old
 from continual.options import ExtendOptions
 from continual.progress import evaluation, masked_note, phase
 from continual.sac import TaskLearner, snapshot, task_view
-from continual.scoring import Score, Scorer, curve_point, reaches
+from continual.scoring import PointHook, Score, Scorer, curve_point, reaches
 from continual.search import SearchResult, search
 from paco.agent import MultiTaskSAC
 from paco.checkpoint import first_non_finite
@@ -62,10 +62,11 @@ class StageOutcome:
 
 
 def learn_task(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: Scorer,
-               make_learner: Callable[[], TaskLearner], bar: tqdm) -> StageOutcome:
+               make_learner: Callable[[], TaskLearner], bar: tqdm,
+               on_point: PointHook) -> StageOutcome:
     """Search the subspace for the new task, decide, grow if needed; the old agent is left as
-    it was."""
-    found = search(agent, tasks, opts, scorer, make_learner, bar)
+    it was. Each point of the search and growth curves goes to ``on_point`` as it is made."""
+    found = search(agent, tasks, opts, scorer, make_learner, bar, on_point)
     solved = reaches(found.score.success, opts.threshold)
     if solved or opts.grow_groups == 0:
         decision = "subspace" if solved else "subspace-below-threshold"
@@ -74,7 +75,7 @@ def learn_task(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, score
         new = assemble(agent, found.actor, agent.critic, agent.critic_target,
                        found.w, found.log_alpha, found.extreme)
         return StageOutcome(new, decision, found, None)
-    growth = _grow_and_train(agent, found, opts, scorer, make_learner, bar)
+    growth = _grow_and_train(agent, found, opts, scorer, make_learner, bar, on_point)
     view = growth.view
     if not (old_groups_equal(agent.actor, view.actor) and old_groups_equal(agent.critic, view.critic)):
         raise RuntimeError("training the new groups changed the old groups")
@@ -87,7 +88,7 @@ def learn_task(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, score
 
 def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOptions,
                     scorer: Scorer, make_learner: Callable[[], TaskLearner],
-                    bar: tqdm) -> GrowthResult:
+                    bar: tqdm, on_point: PointHook) -> GrowthResult:
     """Add the new groups, start w_new one-hot on the first of them (the best subspace point,
     to float rounding), train with SAC with the old groups frozen, and keep the best evaluated point."""
     k, groups = agent.cfg.num_groups, opts.grow_groups
@@ -101,6 +102,7 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
 
     start = scorer(view.actor, view.composition.detach())[0]
     out = GrowthResult(view, start, [curve_point(found.steps, start, w)], 0, 0)
+    on_point("growth", out.curve[0])
     phase(bar, f"growth started: K {k} -> {k + groups}, success {start.success:.2f} at the start; "
                f"SAC on the new groups for {opts.grow_steps} env steps")
     best_state = snapshot(view)
@@ -113,6 +115,7 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
         w_now = view.composition.detach()[0].clone()
         score = scorer(view.actor, w_now[None])[0]
         out.curve.append(curve_point(found.steps + step, score, w_now))
+        on_point("growth", out.curve[-1])
         if score > out.score:
             out.score, best_state = score, snapshot(view)
         evaluation(bar, f"growth step {step}: success {score.success:.2f}, "
