@@ -477,9 +477,10 @@ def train(
         if score is not None and is_new_best(score, best):
             best = save_best(run_dir, payload, score)
 
+    curves = _Curves(logger, tasks, device,
+                     draws_w=config.agent.variant != "mtsac")  # mtsac's W is the fixed identity
     clock = PhaseClock(sync=timings is not None and device.type == "cuda")
-    interval = _IntervalClock(clock, env_steps)
-    curves = _Curves(logger, tasks, device, _IntervalClock(clock, env_steps))
+    interval, log_interval = _IntervalClock(clock, env_steps), _IntervalClock(clock, env_steps)
     with _StopFlag() as stop, one_blas_thread(), logger:
         while vstep < total_vsteps and stop.signum is None:
             if (vstep + 1) % config.env.episode_length == 0:
@@ -517,7 +518,7 @@ def train(
             if logger.enabled and (_crossed(env_steps, num_tasks, config.log.every)
                                    or vstep == total_vsteps):
                 clock.mark("other")
-                curves.point(env_steps)
+                curves.point(env_steps, *log_interval.take(env_steps))
                 clock.mark("log")
             if _crossed(env_steps, num_tasks, config.eval_every) or vstep == total_vsteps:
                 clock.mark("other")
@@ -618,15 +619,17 @@ COUNTED = ("extreme", "w_reset")
 class _Curves:
     """The training curves of a run, sent to its `RunLogger`: update statistics summed on the
     device between points and read once at each point, every evaluation's success and return,
-    and W. With no sink, nothing is summed or drawn."""
+    and W (if ``draws_w``). With no sink, nothing is summed or drawn."""
 
     def __init__(self, logger: RunLogger, tasks: list[str], device: torch.device,
-                 interval: _IntervalClock) -> None:
+                 draws_w: bool) -> None:
         self.logger = logger
         self.tasks = tasks
-        self.interval = interval
         self.sums = torch.zeros(len(CURVE_STATS), len(tasks), device=device)
         self.n = 0
+        self.draws_w = draws_w and logger.enabled
+        if self.draws_w:  # matplotlib and its fonts load now (0.8 s), before the clocks start
+            composition_image(tasks, np.zeros((len(tasks), 1)), "")
 
     def add(self, stats: dict[str, torch.Tensor]) -> None:
         """One update's statistics (no host sync); NaN and Inf count as 0, as in metrics.csv."""
@@ -635,10 +638,10 @@ class _Curves:
             self.sums += torch.nan_to_num(row, nan=0.0, posinf=0.0, neginf=0.0)
             self.n += 1
 
-    def point(self, env_steps: int) -> None:
+    def point(self, env_steps: int, speed: float, spent: dict[str, float]) -> None:
         """One point of every curve: the statistics since the previous point, the env steps
-        per second of training time and the mean time of an update (launch time on a GPU)."""
-        speed, spent = self.interval.take(env_steps)
+        per second of training time since then (``speed``), and the mean time of an update
+        (from ``spent``, the seconds per phase; launch time on a GPU)."""
         values = {"perf/env_steps_per_s": speed}
         if self.n:
             values["perf/update_ms"] = 1e3 * spent["update"] / self.n
@@ -659,7 +662,7 @@ class _Curves:
         for t, s, r in zip(self.tasks, rollouts.success, rollouts.mean_return, strict=True):
             values |= {f"success/{t}": float(s), f"return/{t}": float(r)}
         self.logger.scalars(env_steps, values)
-        if agent.cfg.variant != "mtsac":  # mtsac's W is the fixed identity
+        if self.draws_w:
             w = agent.composition.detach().cpu().numpy()
             self.logger.image("W", env_steps,
                               composition_image(self.tasks, w, f"W at {env_steps} env steps"))
