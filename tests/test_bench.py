@@ -172,7 +172,9 @@ def test_tiny_bench_runs_through_the_cli_and_reports_its_fields(capsys):
     assert layer["ratio_per_sample"] > 0 and layer["cpu_ratio"] > 0
     assert set(layer["met"]) == {"ratio", "ratio_per_sample"}
     assert update["cpu_ratio"] > 0 and collect["cpu_ratio"] > 0 and collect["ratio_mtsac"] > 0
-    assert set(train["share"]) == {"act", "env", "store", "sample", "update", "eval", "other"}
+    assert set(train["share"]) == {"act", "env", "store", "sample", "update", "log", "eval",
+                                   "other"}
+    assert train["shape"]["tensorboard"] is True and train["share"]["log"] > 0
     assert sum(train["share"].values()) == pytest.approx(1.0)
     assert train["env_steps_per_s"] > 0 and train["projected_full_run_hours"] > 0
     assert trained["ratio_no_flush"] > 0 and trained["subnormal_values"]["trained"] > 0
@@ -214,3 +216,10 @@ def test_acting_path_is_bit_identical_after_appending_a_zero_weight_group():
     x, w = torch.randn(T, 1, 6), torch.randn(T, K)
     with torch.inference_mode():
         assert torch.equal(small(x, w), big(x, torch.cat([w, torch.zeros(T, 1)], 1)))
+
+
+def test_train_case_runs_without_the_training_curves(capsys):
+    assert main(["bench", "--case", "train", "--size", "tiny", "--json", "--no-tensorboard"]) == 0
+    (train,) = json.loads(capsys.readouterr().out)
+    assert train["shape"]["tensorboard"] is False and train["share"]["log"] < 0.01
+    assert train["env_steps_per_s"] > 0
