@@ -30,8 +30,12 @@ def metrics(run_dir):
     return list(csv.DictReader(text.splitlines()))
 
 
+TIMINGS = ("steps_per_s", "interval_steps_per_s", "seconds_", "peak_rss_mib")
+"""metrics.csv columns that measure the machine, not the learning."""
+
+
 def comparable(rows):
-    return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
+    return [{k: v for k, v in r.items() if not k.startswith(TIMINGS)} for r in rows]
 
 
 def train_cmd(run_dir, *extra):
