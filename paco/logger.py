@@ -202,8 +202,8 @@ class _Wandb:
                 dir=None if os.environ.get("WANDB_DIR") else str(folder),
             )
         except (wandb.Error, OSError) as e:
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-            raise PacoError(f"cannot start W&B: {first}; log in with `wandb login`, or set "
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0].rstrip(".")
+            raise PacoError(f"cannot start W&B: {first}; without an account or network, set "
                             "WANDB_MODE=offline to log locally and `wandb sync` later") from None
         self.floor = self.run.step  # what a resumed W&B run already holds
 

@@ -428,7 +428,12 @@ def train(
     if ckpt is not None:
         best = _weigh_resumed(run_dir, ckpt, metrics.rows, best)
     record = write_run_config(run_dir, config, tasks, device)
-    logger = run_logger(run_dir, config.log, record, resume_step=env_steps if resume else None)
+    try:
+        logger = run_logger(run_dir, config.log, record, resume_step=env_steps if resume else None)
+    except PacoError:
+        if not resume:  # a new run that cannot log leaves no folder: the same command runs again
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
     agent.to(device)
 
     envs = make_vector_env(tasks, config.env, config.seed)

@@ -225,6 +225,21 @@ def test_wandb_without_the_package_says_how_to_install_it(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_wandb_that_cannot_start_is_a_one_line_error_and_leaves_no_run_folder(tmp_path):
+    pytest.importorskip("wandb")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
+    env |= {"HOME": str(tmp_path), "WANDB_DIR": str(tmp_path)}  # no API key anywhere
+    run = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "paco.cli", "train", "--preset", "smoke",
+                           "--wandb", "--run-dir", str(run), "--no-progress"],
+                          capture_output=True, text=True, timeout=300, env=env,
+                          stdin=subprocess.DEVNULL)
+    assert done.returncode == 2, done.stderr
+    err = done.stderr.strip().splitlines()[-1]
+    assert err.startswith("paco train: error: cannot start W&B: ") and "WANDB_MODE=offline" in err
+    assert not run.exists()  # so the same command runs again once W&B can start
+
+
 def test_sweep_passes_logging_options_and_groups_wandb_by_sweep(tmp_path):
     pytest.importorskip("wandb")
     out = tmp_path / "my-sweep"
