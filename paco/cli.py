@@ -47,7 +47,7 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         ),
         epilog=(
             f"presets: {', '.join(PRESETS)} (default: paper = Tables 7 and 8, MT10-rand)\n"
-            "  quick: reach, handle-press, window-close; about 18 minutes on a 2-core CPU\n"
+            "  quick: reach, handle-press, window-close; about 17 minutes on a 2-core CPU\n"
             "  smoke: a few hundred steps, for tests\n\n"
             f"config keys for --set and --config (name, type, default in the paper preset):\n{rows}"
         ),
