@@ -1,10 +1,11 @@
 """Growing Φ: new parameter groups in every compositional layer, with the old groups frozen.
 
 A grown layer holds the old K groups followed by the new ones. The old tasks get zeros in
-the new columns of W, so they compose the same weights. The new groups start as the layer
-composed at the best subspace point w*, so a new task whose w is one-hot on a new group starts
-out acting as θ = Φ w* (exactly on the batched path, which composes with the same matmul; to
-float rounding on the one-sample acting path, which sums the groups one by one).
+the new columns of W, so they compose the same weights. The actor's new groups start as the
+layer composed at the best subspace point w*, so a new task whose w is one-hot on a new group
+starts out acting as θ = Φ w* (exactly on the batched path, which composes with the same
+matmul; to float rounding on the one-sample acting path, which sums the groups one by one).
+The critic's new groups are the new task's own critic (`continual.sac.NewTaskCritic`).
 
 Freezing part of a Parameter: a gradient hook zeroes the old groups' gradient, and the
 optimiser is a fresh Adam. Adam whose gradient has always been zero has zero moments, and its
@@ -33,7 +34,7 @@ def grow(module: nn.Module, w: Tensor, groups: int, source: nn.Module | None = N
 
     Each new group is the matching layer of ``source`` (default: ``module``) composed at w,
     Σ_k w_k V_k, so a critic can keep the old groups of the shared critic while its new groups
-    come from the copy trained during the search.
+    come from the new task's own critic (``source`` with one group, w = [1]).
     """
     grown = copy.deepcopy(module)
     sources = comp_layers(module if source is None else source)

@@ -4,15 +4,17 @@ The view is a `MultiTaskSAC` with T = 1 whose actor and critic are the modules b
 (frozen or grown ones), whose W is the single row w_new, and whose temperature is the new
 task's. Its optimisers cover only the tensors that require grad.
 
+The new task learns as a task trained from scratch would, but for its actor's start: it
+gets a critic of its own (`NewTaskCritic`) and the initial temperature (``init_alpha``).
+
 The extreme-loss rule in a stage: masking a task (A.2.4) exists to keep one task's exploding
 loss out of the parameters that the other tasks share. In a stage, every tensor that learns
 (w_new, the new task's critic, the new groups) belongs to the new task alone, and the old
 groups are frozen, so there is nothing to protect, and no healthy task to reset w_new from.
-What a stage does meet is an honest large TD error: its critic starts from the old tasks'
-values, and on a trained base its loss starts far above ε (5,800-7,700 against ε = 3,000 on
-a quick base). Masking it would stop the only learning there is, on every update. So a stage
-runs with ε = ∞: only a NaN or infinite loss is masked, and a diverged stage is caught at its
-next evaluation.
+Masking an honest large TD error would only stop the one task that learns (with the shared
+critic as its start, every update of a new task on a quick base was masked: its loss was
+5,800-7,700 against ε = 3,000). So a stage runs with ε = ∞: only a NaN or infinite loss is
+masked, and a diverged stage is caught at its next evaluation.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from paco.agent import MASKED_STREAK_WARNING, Actor, MultiTaskSAC, TwinCritic, o
 from paco.buffer import TaskReplayBuffer
 from paco.config import AgentConfig, EnvConfig
 from paco.envs import ACTION_DIM, OBS_DIM, make_vector_env, true_next_obs
+from paco.nn import CompositionalMLP
 
 STAGE_EXTREME_LOSS = math.inf
 """ε in a stage's one-task view: only non-finite losses are masked (see the module doc)."""
@@ -41,7 +44,35 @@ LOSS_WINDOW = 100
 """Updates averaged for a phase's critic loss at its start and at its end."""
 
 
-def task_view(cfg: AgentConfig, actor: Actor, critic: TwinCritic, w: Tensor,
+class NewTaskCritic(nn.Module):
+    """The new task's own critic in a stage: a twin critic of the shared one's widths with a
+    single parameter group, freshly initialised, used with the code [1] whatever w it is given.
+
+    A new task starts with a critic of its own, as a task trained from scratch does, not
+    with the shared critic composed at the best subspace point: that one predicts the old
+    tasks' values (on a quick base its loss on a new task started near 35,000, against about
+    60 for a fresh one), and the actor, which follows its gradient, is led back to the old
+    skills. w_new then learns from the actor's loss alone. After growth, the single group
+    becomes the new groups of the shared critic (see `_grow_and_train`).
+    """
+
+    def __init__(self, shared: TwinCritic) -> None:
+        super().__init__()
+        self.critic = TwinCritic(*(_one_group_like(q) for q in (shared.q1, shared.q2)))
+
+    def forward(self, obs: Tensor, action: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        code = torch.ones(*w.shape[:-1], 1, dtype=w.dtype, device=w.device)
+        return self.critic(obs, action, code)
+
+
+def _one_group_like(net: CompositionalMLP) -> CompositionalMLP:
+    """A freshly initialised compositional MLP of ``net``'s widths with one group."""
+    layers = list(net.layers)
+    hidden = [layer.out_features for layer in layers[:-1]]
+    return CompositionalMLP(layers[0].in_features, hidden, layers[-1].out_features, 1)
+
+
+def task_view(cfg: AgentConfig, actor: Actor, critic: nn.Module, w: Tensor,
               log_alpha: float) -> MultiTaskSAC:
     """A one-task agent over ``actor`` and ``critic`` that starts at w (K,)."""
     view_cfg = replace(cfg, num_groups=w.numel(), extreme_loss_threshold=STAGE_EXTREME_LOSS)

@@ -2,13 +2,14 @@
 
 Both strategies first score the points the subspace already holds: each old task's w and
 their mean. A new task that an old skill already solves is then found with no training.
-``gradient`` continues with SAC on the new task, training w_new (and a copy of the critic);
+``gradient`` continues with SAC on the new task, training w_new (and the task's own critic);
 ``cmaes`` continues with CMA-ES over the K numbers of w_new, scored by rollouts.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,9 +21,9 @@ from tqdm import tqdm
 
 from continual.options import ExtendOptions
 from continual.progress import evaluation, masked_note, phase
-from continual.sac import TaskLearner, task_view
+from continual.sac import NewTaskCritic, TaskLearner, task_view
 from continual.scoring import Score, Scorer, best_index, curve_point, reaches
-from paco.agent import Actor, MultiTaskSAC, TwinCritic
+from paco.agent import Actor, MultiTaskSAC
 from paco.checkpoint import first_non_finite
 
 
@@ -32,8 +33,8 @@ class SearchResult:
 
     actor: Actor
     """The frozen actor the search ran with (bit-identical to the checkpoint's)."""
-    critic: TwinCritic
-    """The new task's critic: the copy SAC trained, or the shared one for ``cmaes``."""
+    critic: NewTaskCritic | None
+    """The new task's own critic as the gradient search trained it; None when no SAC ran."""
     w: Tensor
     score: Score
     log_alpha: float
@@ -51,13 +52,11 @@ class SearchResult:
             self.w, self.score = w, score
 
 
-def candidates(agent: MultiTaskSAC, tasks: list[str]) -> tuple[list[str], Tensor, Tensor]:
-    """Names, points (T+1, K) and temperatures of the subspace's own candidates."""
+def candidates(agent: MultiTaskSAC, tasks: list[str]) -> tuple[list[str], Tensor]:
+    """Names and points (T+1, K) of the subspace's own candidates."""
     w = agent.composition.detach()
-    log_alpha = agent.log_alpha.detach()
     names = [f"w of {t}" for t in tasks] + ["mean of the old w"]
-    return (names, torch.cat([w, w.mean(0, keepdim=True)]),
-            torch.cat([log_alpha, log_alpha.mean(0, keepdim=True)]))
+    return names, torch.cat([w, w.mean(0, keepdim=True)])
 
 
 def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: Scorer,
@@ -65,12 +64,12 @@ def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: S
     """Score the candidates, then search from the best of them unless it already reaches
     the threshold (or ``search_steps`` is 0)."""
     actor = copy.deepcopy(agent.actor).requires_grad_(False)  # Φ stays as it is
-    names, ws, log_alphas = candidates(agent, tasks)
+    names, ws = candidates(agent, tasks)
     scores = scorer(actor, ws)
     best = best_index(scores)
     result = SearchResult(
-        actor=actor, critic=agent.critic, w=ws[best], score=scores[best],
-        log_alpha=float(log_alphas[best]),
+        actor=actor, critic=None, w=ws[best], score=scores[best],
+        log_alpha=math.log(agent.cfg.init_alpha),  # a new task's temperature starts afresh
         candidates=[{"name": n, "chosen": i == best, **s.as_dict(), "w": w.tolist()}
                     for i, (n, s, w) in enumerate(zip(names, scores, ws, strict=True))],
         curve=[curve_point(0, scores[best], ws[best])],
@@ -94,8 +93,8 @@ def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: S
 
 def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, scorer: Scorer,
               learner: TaskLearner, bar: tqdm) -> None:
-    """SAC on the new task: the actor trains w_new only; the critic is a trainable copy."""
-    critic = copy.deepcopy(agent.critic)
+    """SAC on the new task: the actor trains w_new only, with a critic of the task's own."""
+    critic = NewTaskCritic(agent.critic)
     view = task_view(agent.cfg, result.actor, critic, result.w, result.log_alpha)
 
     def evaluate(step: int) -> bool:

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from continual.growth import freeze_old_groups, grow, old_groups_equal, with_old_groups
 from continual.options import ExtendOptions
 from continual.progress import evaluation, masked_note, phase
-from continual.sac import TaskLearner, snapshot, task_view
+from continual.sac import NewTaskCritic, TaskLearner, snapshot, task_view
 from continual.scoring import Score, Scorer, curve_point, reaches
 from continual.search import SearchResult, search
 from paco.agent import MultiTaskSAC
@@ -88,11 +88,16 @@ def learn_task(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, score
 def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOptions,
                     scorer: Scorer, make_learner: Callable[[], TaskLearner],
                     bar: tqdm) -> GrowthResult:
-    """Add the new groups, start w_new one-hot on the first of them (the best subspace point,
-    to float rounding), train with SAC with the old groups frozen, and keep the best evaluated point."""
+    """Add the new groups, start w_new one-hot on the first of them, train with SAC with the
+    old groups frozen, and keep the best evaluated point.
+
+    The actor's new groups start as Φ composed at the best subspace point (to float
+    rounding); the critic's are the new task's own critic, as the gradient search trained it,
+    or a fresh one (see `NewTaskCritic`)."""
     k, groups = agent.cfg.num_groups, opts.grow_groups
     actor = grow(agent.actor, found.w, groups)
-    critic = grow(agent.critic, found.w, groups, source=found.critic)
+    own = (found.critic or NewTaskCritic(agent.critic)).critic  # one group, used with code [1]
+    critic = grow(agent.critic, torch.ones(1), groups, source=own)
     w = torch.zeros(k + groups)
     w[k] = 1.0
     view = task_view(agent.cfg, actor, critic, w, found.log_alpha)

@@ -400,8 +400,9 @@ def test_extend_learns_on_a_base_whose_loss_starts_above_epsilon(smoke, tmp_path
     stage = record["stages"][0]
     search, growth = stage["search"], stage["growth"]
     eps = preset("smoke").agent.extreme_loss_threshold
-    assert search["critic_loss_start"] > 100 * eps  # the base shows the bug ...
-    assert search["updates"] > 0 and search["masked_updates"] == 0  # ... and nothing is masked
+    # the new task's critic is its own, not the shared one: its loss starts small
+    assert search["critic_loss_start"] < eps
+    assert search["updates"] > 0 and search["masked_updates"] == 0
     assert growth["updates"] > 0 and growth["masked_updates"] == 0
     assert any(p["w"] != search["curve"][0]["w"] for p in search["curve"][1:]), "w_new stuck"
     assert any(p["w"] != growth["curve"][0]["w"] for p in growth["curve"][1:]), "growth stuck"
