@@ -9,6 +9,7 @@ import argparse
 import importlib
 import json
 import sys
+import textwrap
 import time
 from collections.abc import Collection
 from pathlib import Path
@@ -35,7 +36,10 @@ class _Parser(argparse.ArgumentParser):
 def _train_parser(sub: argparse._SubParsersAction) -> None:
     from paco.config import PRESETS, field_docs
 
-    rows = "\n".join(f"  {name:<32} {tp:<8} {default}" for name, tp, default in field_docs())
+    rows = "\n".join(
+        f"  {name:<32} {tp:<12} {default}"
+        + "".join(f"\n      {line}" for line in textwrap.wrap(doc, 82))
+        for name, tp, default, doc in field_docs())
     p = sub.add_parser(
         "train",
         help="train PaCo (or a variant) on Meta-World",
@@ -46,9 +50,13 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
             "then the flags below."
         ),
         epilog=(
-            f"presets: {', '.join(PRESETS)} (default: paper = Tables 7 and 8, MT10-rand)\n"
+            f"presets: {', '.join(PRESETS)} (default: paper = Tables 7 and 8, MT10-rand, with\n"
+            "  the official code's settings where the appendix gives none; see README)\n"
             "  quick: reach, handle-press, window-close; about 18 minutes on a 2-core CPU\n"
-            "  smoke: a few hundred steps, for tests\n\n"
+            "  quick-official: quick with the official code's settings, as paper has them\n"
+            "  smoke: a few hundred steps, for tests\n"
+            "  quick and smoke keep paco's earlier values of the keys in README's table of\n"
+            "  the official settings (Presets)\n\n"
             f"config keys for --set and --config (name, type, default in the paper preset):\n{rows}"
         ),
     )

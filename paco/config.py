@@ -7,8 +7,14 @@ fields by their dotted names, with the value parsed to the field's type.
 
 from __future__ import annotations
 
+import ast
+import contextlib
 import dataclasses
+import inspect
+import math
+import textwrap
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -18,6 +24,11 @@ from paco.counts import count
 from paco.errors import PacoError
 
 VARIANTS = ("paco", "maskout", "vanilla", "mtsac")
+STD_TRANSFORMS = ("clipped_exp", "tanh")
+INITS = ("official", "torch")
+COMPOSITION_INITS = ("normal", "row_sum_one")
+EXTREME_TESTS = ("total", "split")
+WARMUP_ACTIONS = ("policy", "uniform")
 EVAL_SEED = 12345
 """Default reset seed of `paco eval`; `paco extend` scores its success tables with it too, so
 ``paco eval --checkpoint OUT --episodes E`` reproduces them."""
@@ -58,12 +69,35 @@ class AgentConfig:
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     composition_lr: float = 3e-4
-    alpha_lr: float = 3e-4
+    alpha_lr: float = 1e-4
+    """The temperatures' learning rate (the official code's ``alpha_lr``)."""
+    log_alpha_min: float | None = -10.0
+    """Floor of log α where the losses use it (the official ``min_log_alpha``): a log α below
+    it counts as the floor and gets no gradient. None: no floor."""
+    log_alpha_max: float | None = 0.0
+    """Ceiling of log α, clamped in place after every update (``max_log_alpha``). None: none."""
     init_alpha: float = 1.0
+    target_entropy: float | str = "auto"
+    """``auto``: ALF's default, Σ over action dims of log(high - low) + log 0.1, which is
+    4 (log 2 + log 0.1) = -6.44 for Meta-World's [-1, 1]^4; or a number (-4 is -|A|)."""
     gamma: float = 0.99
     tau: float = 0.005
     extreme_loss_threshold: float = 3e3
     """ε: a task whose loss exceeds it gets no gradient in that update (A.2.4)."""
+    extreme_test: str = "total"
+    """Which loss is tested against ε. ``total``: each task's critic, actor and α losses
+    together, as the official code sums them, then all of that task's terms are masked;
+    ``split``: the critic loss and then the actor loss, masked separately."""
+    std_transform: str = "clipped_exp"
+    """The actor's std from its raw output: ``clipped_exp`` exp(clamp(raw, -10, 2)), as the
+    official code; ``tanh`` log-std squashed smoothly into [-5, 2]."""
+    init: str = "official"
+    """``official``: zero biases, Xavier-uniform actor hidden layers, U(±1/√fan_in) critic
+    hidden layers, U(±0.003) critic output, truncated-normal gain-0.3 actor output;
+    ``torch``: nn.Linear's default everywhere. Either way the K groups start identical."""
+    composition_init: str = "normal"
+    """W's initial rows: ``normal`` every entry N(0, 1), as the official code;
+    ``row_sum_one`` the same draw re-centred so that each row sums to 1."""
 
 
 @dataclass(frozen=True)
@@ -75,9 +109,15 @@ class TrainConfig:
     total_steps: int = 20_000_000
     """Environment steps summed over all tasks."""
     exploration_steps: int = 1500
-    """Random-action steps per task before learning starts."""
+    """Steps per task before learning starts (their actions: ``warmup_actions``)."""
+    warmup_actions: str = "policy"
+    """Actions of the exploration steps: ``policy`` the untrained agent's stochastic policy,
+    as the official code collects them; ``uniform`` uniform random actions."""
     buffer_size: int = 1_000_000
-    """Replay capacity summed over all tasks."""
+    """Replay capacity summed over all tasks; used only when ``buffer_per_task`` is 0."""
+    buffer_per_task: int = 1_000_000
+    """Replay capacity of each task (the official code keeps 1M per env, one env per task);
+    0: ``buffer_size // tasks``, how runs made before this key were sized."""
     eval_every: int = 200_000
     """Evaluate (and checkpoint) every this many total env steps."""
     eval_episodes: int = 10
@@ -91,91 +131,21 @@ class TrainConfig:
 MAX_GROUPS = 1024
 """The largest K a config may hold (``paco extend`` keeps grown runs within it too)."""
 
-PRESETS: dict[str, TrainConfig] = {
-    "paper": TrainConfig(),
-    # Three tasks that multi-task SAC learns within this budget on a 2-core CPU. The paper's
-    # transfer base set (reach, door-open, drawer-open) learned only reach in 240k steps there;
-    # drawer-close is left out because `paco extend` demonstrates it as the new task.
-    "quick": TrainConfig(
-        env=EnvConfig(tasks=("reach-v3", "handle-press-v3", "window-close-v3")),
-        agent=AgentConfig(num_groups=3, hidden=(128, 128), batch_size=384),
-        total_steps=300_000,
-        exploration_steps=1500,
-        buffer_size=300_000,
-        eval_every=30_000,
-        eval_episodes=10,
-    ),
-    "smoke": TrainConfig(
-        env=EnvConfig(tasks=("reach-v3", "push-v3"), episode_length=50),
-        agent=AgentConfig(num_groups=2, hidden=(32, 32), batch_size=32),
-        total_steps=400,
-        exploration_steps=50,
-        buffer_size=1000,
-        eval_every=200,
-        eval_episodes=1,
-    ),
+LEGACY: dict[str, Any] = {
+    "buffer_per_task": 0,
+    "warmup_actions": "uniform",
+    "agent.alpha_lr": 3e-4,
+    "agent.log_alpha_min": None,
+    "agent.log_alpha_max": None,
+    "agent.target_entropy": -4.0,
+    "agent.extreme_test": "split",
+    "agent.std_transform": "tanh",
+    "agent.init": "torch",
+    "agent.composition_init": "row_sum_one",
 }
-
-
-def preset(name: str) -> TrainConfig:
-    if name not in PRESETS:
-        raise PacoError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
-    return PRESETS[name]
-
-
-def to_dict(config: Any) -> dict[str, Any]:
-    """A JSON-ready dict of a config (tuples become lists)."""
-    return dataclasses.asdict(config)
-
-
-def from_dict(data: dict[str, Any]) -> TrainConfig:
-    """Rebuild a `TrainConfig` from `to_dict` output; unknown keys are an error."""
-    return _apply(TrainConfig(), flatten(data))
-
-
-def apply_overrides(config: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
-    """Replace fields by dotted name, e.g. ``{"agent.num_groups": "3"}``; strings are parsed."""
-    return _apply(config, overrides)
-
-
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Flattened overrides from a TOML file whose tables mirror the config (``[agent]`` ...)."""
-    try:
-        with open(path, "rb") as f:
-            return flatten(tomllib.load(f))
-    except FileNotFoundError:
-        raise PacoError(f"config file not found: {path}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise PacoError(f"config file {path} is not valid TOML: {e}") from None
-    except OSError as e:
-        raise PacoError(f"cannot read config file {path}: {e.strerror}") from None
-
-
-def parse_set(items: list[str]) -> dict[str, str]:
-    """``["agent.num_groups=3"]`` -> ``{"agent.num_groups": "3"}``."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise PacoError(f"--set expects key=value, got {item!r}")
-        out[key.strip()] = value.strip()
-    return out
-
-
-def field_docs() -> list[tuple[str, str, str]]:
-    """(dotted name, type, default) for every config field, for ``--help``."""
-    rows = []
-    for prefix, cls, default in (
-        ("", TrainConfig, TrainConfig()),
-        ("env.", EnvConfig, EnvConfig()),
-        ("agent.", AgentConfig, AgentConfig()),
-    ):
-        hints = typing.get_type_hints(cls)
-        for f in dataclasses.fields(cls):
-            if dataclasses.is_dataclass(hints[f.name]):
-                continue
-            rows.append((prefix + f.name, _type_name(hints[f.name]), repr(getattr(default, f.name))))
-    return rows
+"""How paco trained before it followed the official code (issue 13), by dotted key. A config
+read back without one of these keys was made before it existed, so `from_dict` gives it this
+value; the ``quick`` and ``smoke`` presets keep all of them for now."""
 
 
 def _type_name(tp: Any) -> str:
@@ -217,7 +187,18 @@ def _apply(config: Any, overrides: dict[str, Any], prefix: str = "") -> Any:
 
 
 def _coerce(key: str, value: Any, tp: Any) -> Any:
-    """Parse ``value`` (a string from the command line, or a TOML value) to type ``tp``."""
+    """Parse ``value`` (a string from the command line, or a TOML value) to type ``tp``.
+
+    A union tries its types in order; ``none`` (or None) is None where the union has it.
+    """
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        members = typing.get_args(tp)
+        if type(None) in members and (value is None or str(value).strip().lower() == "none"):
+            return None
+        for member in (m for m in members if m is not type(None)):
+            with contextlib.suppress(PacoError):
+                return _coerce(key, value, member)
+        raise PacoError(f"bad value for {key}: {value!r} is not of type {_type_name(tp)}")
     try:
         if typing.get_origin(tp) is tuple:
             (item_tp, _) = typing.get_args(tp)
@@ -241,6 +222,123 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
         raise PacoError(f"bad value for {key}: {value!r} is not of type {_type_name(tp)}") from None
 
 
+def _legacy(config: TrainConfig) -> TrainConfig:
+    """``config`` with every `LEGACY` setting."""
+    return _apply(config, LEGACY)
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(),
+    # Three tasks that multi-task SAC learns within this budget on a 2-core CPU. The paper's
+    # transfer base set (reach, door-open, drawer-open) learned only reach in 240k steps there;
+    # drawer-close is left out because `paco extend` demonstrates it as the new task.
+    "quick": _legacy(TrainConfig(
+        env=EnvConfig(tasks=("reach-v3", "handle-press-v3", "window-close-v3")),
+        agent=AgentConfig(num_groups=3, hidden=(128, 128), batch_size=384),
+        total_steps=300_000,
+        exploration_steps=1500,
+        buffer_size=300_000,
+        eval_every=30_000,
+        eval_episodes=10,
+    )),
+    "smoke": _legacy(TrainConfig(
+        env=EnvConfig(tasks=("reach-v3", "push-v3"), episode_length=50),
+        agent=AgentConfig(num_groups=2, hidden=(32, 32), batch_size=32),
+        total_steps=400,
+        exploration_steps=50,
+        buffer_size=1000,
+        eval_every=200,
+        eval_episodes=1,
+    )),
+}
+OFFICIAL: dict[str, Any] = {
+    k: v for k, v in flatten(dataclasses.asdict(TrainConfig())).items() if k in LEGACY}
+"""The official code's value of every `LEGACY` key: the defaults, which the paper preset has."""
+PRESETS["quick-official"] = _apply(PRESETS["quick"], OFFICIAL)
+
+
+def preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise PacoError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+def replay_capacity(config: TrainConfig, num_tasks: int) -> int:
+    """Replay transitions kept per task: ``buffer_per_task``, or if 0 ``buffer_size // tasks``."""
+    return config.buffer_per_task or max(1, config.buffer_size // num_tasks)
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a config (tuples become lists)."""
+    return dataclasses.asdict(config)
+
+
+def from_dict(data: dict[str, Any]) -> TrainConfig:
+    """Rebuild a `TrainConfig` from `to_dict` output; unknown keys are an error.
+
+    A key that ``data`` lacks takes its `LEGACY` value if it has one (a run's config.json or
+    checkpoint from before that key then loads as the run was made), else its default.
+    """
+    return _apply(TrainConfig(), LEGACY | flatten(data))
+
+
+def apply_overrides(config: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
+    """Replace fields by dotted name, e.g. ``{"agent.num_groups": "3"}``; strings are parsed."""
+    return _apply(config, overrides)
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Flattened overrides from a TOML file whose tables mirror the config (``[agent]`` ...)."""
+    try:
+        with open(path, "rb") as f:
+            return flatten(tomllib.load(f))
+    except FileNotFoundError:
+        raise PacoError(f"config file not found: {path}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise PacoError(f"config file {path} is not valid TOML: {e}") from None
+    except OSError as e:
+        raise PacoError(f"cannot read config file {path}: {e.strerror}") from None
+
+
+def parse_set(items: list[str]) -> dict[str, str]:
+    """``["agent.num_groups=3"]`` -> ``{"agent.num_groups": "3"}``."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise PacoError(f"--set expects key=value, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def field_docs() -> list[tuple[str, str, str, str]]:
+    """(dotted name, type, default, docstring) for every config field, for ``--help``."""
+    rows = []
+    for prefix, cls, default in (
+        ("", TrainConfig, TrainConfig()),
+        ("env.", EnvConfig, EnvConfig()),
+        ("agent.", AgentConfig, AgentConfig()),
+    ):
+        hints = typing.get_type_hints(cls)
+        docs = _attribute_docs(cls)
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(hints[f.name]):
+                continue
+            rows.append((prefix + f.name, _type_name(hints[f.name]),
+                         repr(getattr(default, f.name)), docs.get(f.name, "")))
+    return rows
+
+
+def _attribute_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each field of a dataclass, on one line."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {field.target.id: " ".join(doc.value.value.split())
+            for field, doc in zip(body, body[1:], strict=False)
+            if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
+            and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant)
+            and isinstance(doc.value.value, str)}
+
+
 def validate(config: TrainConfig) -> TrainConfig:
     """Reject values that cannot work, with one line naming the field."""
     a, e = config.agent, config.env
@@ -258,12 +356,28 @@ def validate(config: TrainConfig) -> TrainConfig:
         (all(x > 0 for x in (a.actor_lr, a.critic_lr, a.composition_lr, a.alpha_lr)),
          "learning rates must be > 0"),
         (a.init_alpha > 0, "agent.init_alpha must be > 0"),
+        (all(b is None or not math.isnan(b) for b in (a.log_alpha_min, a.log_alpha_max)),
+         "agent.log_alpha_min and agent.log_alpha_max must be numbers or none"),
+        (None in (a.log_alpha_min, a.log_alpha_max) or a.log_alpha_min <= a.log_alpha_max,
+         "agent.log_alpha_min must be <= agent.log_alpha_max"),
+        (a.target_entropy == "auto" or (isinstance(a.target_entropy, int | float)
+                                        and math.isfinite(a.target_entropy)),
+         "agent.target_entropy must be auto or a finite number"),
+        (a.extreme_test in EXTREME_TESTS, f"agent.extreme_test must be {' or '.join(EXTREME_TESTS)}"),
+        (a.std_transform in STD_TRANSFORMS,
+         f"agent.std_transform must be {' or '.join(STD_TRANSFORMS)}"),
+        (a.init in INITS, f"agent.init must be {' or '.join(INITS)}"),
+        (a.composition_init in COMPOSITION_INITS,
+         f"agent.composition_init must be {' or '.join(COMPOSITION_INITS)}"),
         (0 <= a.gamma <= 1, "agent.gamma must be in [0, 1]"),
         (0 < a.tau <= 1, "agent.tau must be in (0, 1]"),
         (a.extreme_loss_threshold > 0, "agent.extreme_loss_threshold must be > 0"),
         (1 <= config.total_steps <= 10**12, "total_steps (--steps) must be in [1, 1e12]"),
         (config.exploration_steps >= 0, "exploration_steps must be >= 0"),
         (1 <= config.buffer_size <= 10**10, "buffer_size must be in [1, 1e10]"),
+        (0 <= config.buffer_per_task <= 10**10, "buffer_per_task must be in [0, 1e10]"),
+        (config.warmup_actions in WARMUP_ACTIONS,
+         f"warmup_actions must be {' or '.join(WARMUP_ACTIONS)}"),
         (config.exploration_steps <= 10**12, "exploration_steps must be <= 1e12"),
         (1 <= config.eval_every <= 10**12, "eval_every (--eval-every) must be in [1, 1e12]"),
         (1 <= config.eval_episodes <= 10**6, "eval_episodes (--eval-episodes) must be in [1, 1e6]"),
