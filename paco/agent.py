@@ -27,9 +27,28 @@ from threadpoolctl import ThreadpoolController
 from torch import Tensor, nn
 
 from paco.config import AgentConfig
-from paco.nn import CompositionalMLP, OneHotMLP
+from paco.nn import CompositionalLinear, CompositionalMLP, GroupInit, OneHotMLP
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+"""The range into which the ``tanh`` std transform squashes the log-std."""
+CLIPPED_LOG_STD_MIN, CLIPPED_LOG_STD_MAX = -10.0, 2.0
+"""The official ``clipped_exp(clip_value_min=-10, clip_value_max=2)`` bounds of the log-std."""
+ACTION_LOW, ACTION_HIGH = -1.0, 1.0
+"""The bounds of every action dimension (the tanh-Gaussian's, and Meta-World's)."""
+TARGET_ENTROPY_MIN_PROB = 0.1
+"""ALF's ``calc_default_target_entropy(spec, min_prob=0.1)``: ``target_entropy = auto``
+supposes each action dimension's probability concentrates on 0.1 of its range."""
+CRITIC_SHARE = 0.5
+"""The critic loss's weight in the ``total`` extreme-loss test. The official code samples
+sequences of two steps (``mini_batch_length=2``); its TD loss is zero on the second step
+(ALF's ``TDLoss`` pads it), while the actor and α losses count on both, and each task's
+loss is averaged over both steps before the ε test. paco's batch is of single steps."""
+PROJECTION_GAIN = 0.3
+"""The official actor output layers' ``projection_output_init_gain``."""
+CRITIC_OUTPUT_BOUND = 0.003
+"""The official critic output layer's weights: uniform in ±0.003."""
+TRUNCATED_NORMAL_STD = 0.87962566
+"""The std of N(0, 1) truncated to ±2, by which ALF's variance-scaling init divides."""
 MASKED_STREAK_WARNING = 1000
 """Consecutive masked updates of a task after which `paco train` and `paco extend` warn that
 it is not learning."""
@@ -41,29 +60,121 @@ more, and on a busy machine every parallel region can wait milliseconds for a co
 ran at 163 env steps/s on one thread against 101 on two."""
 
 
-def build_network(cfg: AgentConfig, num_tasks: int, in_dim: int, out_dim: int) -> nn.Module:
+def build_network(cfg: AgentConfig, num_tasks: int, in_dim: int, out_dim: int,
+                  role: str) -> nn.Module:
+    """The ``actor`` or a ``critic`` network of the variant, initialised per ``cfg.init``."""
     if cfg.variant == "mtsac":
-        return OneHotMLP(in_dim, list(cfg.hidden), out_dim, num_tasks)
-    return CompositionalMLP(in_dim, list(cfg.hidden), out_dim, cfg.num_groups)
+        net: nn.Module = OneHotMLP(in_dim, list(cfg.hidden), out_dim, num_tasks)
+    else:
+        net = CompositionalMLP(in_dim, list(cfg.hidden), out_dim, cfg.num_groups)
+    if cfg.init == "official":
+        official_init(net, role)
+    return net
 
 
-def squash_log_std(raw: Any, tanh: Callable[[Any], Any]) -> Any:
-    """The network's raw log-std output mapped smoothly into [LOG_STD_MIN, LOG_STD_MAX]
-    (a torch tensor with ``torch.tanh``, an array with ``np.tanh``)."""
+def linear_layers(net: nn.Module) -> list[nn.Module]:
+    """The Linear (or compositional) layers of a `CompositionalMLP` or `OneHotMLP`, in order."""
+    if isinstance(net, CompositionalMLP):
+        return list(net.layers)
+    return [m for m in net.net if isinstance(m, nn.Linear)]
+
+
+def _xavier_uniform(weight: Tensor) -> None:
+    nn.init.xavier_uniform_(weight)
+
+
+def _fan_in_uniform(weight: Tensor) -> None:
+    """ALF's variance scaling with gain √(1/3), fan_in, uniform: U(±1/√fan_in)."""
+    bound = 1.0 / math.sqrt(weight.shape[0])
+    weight.uniform_(-bound, bound)
+
+
+def _critic_output(weight: Tensor) -> None:
+    weight.uniform_(-CRITIC_OUTPUT_BOUND, CRITIC_OUTPUT_BOUND)
+
+
+def _projection(weight: Tensor) -> None:
+    """ALF's default variance scaling at gain 0.3: N(0, 1) truncated to ±2, scaled so that
+    the std is 0.3/√fan_in."""
+    std = PROJECTION_GAIN / math.sqrt(weight.shape[0])
+    nn.init.trunc_normal_(weight, a=-2.0, b=2.0).mul_(std / TRUNCATED_NORMAL_STD)
+
+
+OFFICIAL_WEIGHTS: dict[str, tuple[Callable[[Tensor], None], Callable[[Tensor], None]]] = {
+    "actor": (_xavier_uniform, _projection),
+    "critic": (_fan_in_uniform, _critic_output),
+}
+"""Per network, how the official code draws the weights ``(in, out)`` of its hidden layers
+and of its output layer (ActorDistributionCompositionalNetwork, CriticCompositionalNetwork,
+CompositionalNormalProjectionNetwork). Every bias starts at 0."""
+
+
+def _zero_bias(draw: Callable[[Tensor], None]) -> GroupInit:
+    def init(weight: Tensor, bias: Tensor) -> None:
+        draw(weight)
+        bias.zero_()
+    return init
+
+
+def official_init(net: nn.Module, role: str) -> None:
+    """Re-draw ``net`` (``actor`` or ``critic``) as the official code initialises it; each
+    compositional layer still draws one group and copies it K times (A.2.1)."""
+    hidden, output = OFFICIAL_WEIGHTS[role]
+    layers = linear_layers(net)
+    for i, layer in enumerate(layers):
+        init = _zero_bias(output if i == len(layers) - 1 else hidden)
+        if isinstance(layer, CompositionalLinear):
+            layer.reset_parameters(init)
+        else:
+            with torch.no_grad():
+                init(layer.weight.T, layer.bias)  # nn.Linear stores (out, in)
+
+
+def actor_log_std(raw: Any, transform: str, tanh: Callable[[Any], Any]) -> Any:
+    """The actor's log-std from its raw output, for the torch path (``torch.tanh``) and the
+    NumPy one (``np.tanh``) alike: ``clipped_exp`` clamps it to [-10, 2], so that the std is
+    the official exp(clamp(raw, -10, 2)); ``tanh`` maps it smoothly into [-5, 2]."""
+    if transform == "clipped_exp":
+        return raw.clip(CLIPPED_LOG_STD_MIN, CLIPPED_LOG_STD_MAX)
     return LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (tanh(raw) + 1)
 
 
-class Actor(nn.Module):
-    """A tanh-Gaussian policy; ``net(obs, w)`` gives the mean and log-std of each action."""
+def target_entropy_of(setting: float | str, action_dim: int) -> float:
+    """The SAC target entropy: a number as it is; ``auto``, ALF's default for actions in
+    [ACTION_LOW, ACTION_HIGH]^action_dim, Σ over dims of log(high - low) + log(min_prob)."""
+    if setting == "auto":
+        width = ACTION_HIGH - ACTION_LOW
+        return action_dim * (math.log(width) + math.log(TARGET_ENTROPY_MIN_PROB))
+    return float(setting)
 
-    def __init__(self, net: nn.Module, action_dim: int) -> None:
+
+def initial_composition(num_tasks: int, num_groups: int, how: str) -> Tensor:
+    """W's first value (``agent.composition_init``), one N(0, 1) draw either way.
+
+    ``normal`` keeps the draw, as the official TaskEncodingNetwork does; with the groups
+    identical, task τ then starts from θ = (Σ_k w_τk) V, so the tasks start at different
+    scales of one network. ``row_sum_one`` re-centres each row to sum to 1: every task then
+    starts from θ = V, while the rows still differ, so the groups get different gradients.
+    """
+    noise = torch.randn(num_tasks, num_groups)
+    if how == "normal":
+        return noise
+    return noise - noise.mean(1, keepdim=True) + 1 / num_groups
+
+
+class Actor(nn.Module):
+    """A tanh-Gaussian policy; ``net(obs, w)`` gives the mean and the raw log-std of each
+    action, which ``std_transform`` (see `actor_log_std`) turns into the log-std."""
+
+    def __init__(self, net: nn.Module, action_dim: int, std_transform: str) -> None:
         super().__init__()
         self.net = net
         self.action_dim = action_dim
+        self.std_transform = std_transform
 
     def forward(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         mean, raw_log_std = self.net(obs, w).split(self.action_dim, dim=-1)
-        return mean, squash_log_std(raw_log_std, torch.tanh)
+        return mean, actor_log_std(raw_log_std, self.std_transform, torch.tanh)
 
     def sample(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         """A reparameterised action in [-1, 1] and its log-probability."""
@@ -163,21 +274,19 @@ class MultiTaskSAC(nn.Module):
         flush_subnormals()  # also in a thread other than the one that imported paco
         self.cfg = cfg
         self.num_tasks = num_tasks
-        self.target_entropy = -float(action_dim)
+        self.target_entropy = target_entropy_of(cfg.target_entropy, action_dim)
         net = build_network
-        self.actor = Actor(net(cfg, num_tasks, obs_dim, 2 * action_dim), action_dim)
-        self.critic = TwinCritic(
-            net(cfg, num_tasks, obs_dim + action_dim, 1), net(cfg, num_tasks, obs_dim + action_dim, 1)
-        )
+        self.actor = Actor(net(cfg, num_tasks, obs_dim, 2 * action_dim, "actor"), action_dim,
+                           cfg.std_transform)
+        critic_in = obs_dim + action_dim
+        self.critic = TwinCritic(net(cfg, num_tasks, critic_in, 1, "critic"),
+                                 net(cfg, num_tasks, critic_in, 1, "critic"))
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         if cfg.variant == "mtsac":
             self.register_buffer("composition", torch.eye(num_tasks))
         else:
-            # Each row sums to 1: with the groups initialised identically (A.2.1), every
-            # task then starts from the same θ = V, while the rows still differ so that the
-            # groups receive different gradients and can specialise.
-            noise = torch.randn(num_tasks, cfg.num_groups)
-            self.composition = nn.Parameter(noise - noise.mean(1, keepdim=True) + 1 / cfg.num_groups)
+            self.composition = nn.Parameter(
+                initial_composition(num_tasks, cfg.num_groups, cfg.composition_init))
         self.log_alpha = nn.Parameter(torch.full((num_tasks,), math.log(cfg.init_alpha)))
         self.register_buffer("extreme_counts", torch.zeros(num_tasks, dtype=torch.long))
         # Consecutive extreme updates per task, and the longest run since it was last read:
@@ -286,8 +395,8 @@ class MultiTaskSAC(nn.Module):
         w = self.composition
         obs, action, reward = batch["obs"], batch["action"], batch["reward"]
         next_obs, done = batch["next_obs"], batch["done"]
-        alpha = self.log_alpha.exp().detach()
-        batch_size = obs.shape[1]
+        log_alpha = self._used_log_alpha()
+        alpha = log_alpha.exp().detach()
 
         with torch.no_grad():
             next_action, next_log_prob = self.actor.sample(next_obs, w)
@@ -300,56 +409,12 @@ class MultiTaskSAC(nn.Module):
         if loss_scale is not None:
             err1, err2 = err1 * loss_scale[:, None].sqrt(), err2 * loss_scale[:, None].sqrt()
         critic_loss_t = (err1.pow(2) + err2.pow(2)).detach().mean(1)
-        extreme = self.is_extreme(critic_loss_t)
-        keep = ~extreme if self.masks_extremes else torch.ones_like(extreme)
-        n_keep = keep.sum().clamp(min=1) * batch_size
-        # Masking the per-sample errors (not the task losses) keeps an exploded task's
-        # inf/NaN out of the backward pass: its gradient is exactly zero.
-        k = keep[:, None]
-        critic_loss = (
-            torch.where(k, err1, 0).pow(2).sum() + torch.where(k, err2, 0).pow(2).sum()
-        ) / n_keep
-
-        if self.composition_opt is not None:
-            self.composition_opt.zero_grad(set_to_none=True)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
-        new_action, log_prob = self.actor.sample(obs, w)
-        with _frozen(self.critic):  # the actor loss needs dQ/da, not the critic's gradients
-            pq1, pq2 = self.critic(obs, new_action, w.detach())
-        actor_terms = alpha[:, None] * log_prob - torch.min(pq1, pq2)
-        actor_loss_t = actor_terms.detach().mean(1)
-        actor_extreme = self.is_extreme(actor_loss_t.abs())
-        critic_extreme, extreme = extreme, extreme | actor_extreme
-        keep_actor = ~extreme if self.masks_extremes else torch.ones_like(extreme)
-        n_keep_actor = keep_actor.sum().clamp(min=1) * batch_size
-        actor_loss = torch.where(keep_actor[:, None], actor_terms, 0).sum() / n_keep_actor
-        entropy_gap = torch.where(keep_actor[:, None], log_prob.detach() + self.target_entropy, 0)
-        alpha_loss = -(self.log_alpha[:, None] * entropy_gap).sum() / n_keep_actor
-
-        if self.actor_opt is not None:  # None when paco extend freezes the whole actor
-            self.actor_opt.zero_grad(set_to_none=True)
-        self.alpha_opt.zero_grad(set_to_none=True)
-        (actor_loss + alpha_loss).backward()
-        # Where a task's own parameter got no gradient at all (its w when its critic loss was
-        # masked, and then its actor loss too; its α when either was), Adam's momentum would
-        # still move it. Those rows are put back, so the task really sits the update out.
-        own = [(p, rows) for p, rows in ((self.composition, critic_extreme),
-                                         (self.log_alpha, extreme))
-               if isinstance(p, nn.Parameter) and self.masks_extremes]
-        before = [p.detach().clone() for p, _ in own]
-        if self.actor_opt is not None:
-            self.actor_opt.step()
-        self.alpha_opt.step()
-        if self.composition_opt is not None:
-            self.composition_opt.step()
-        with torch.no_grad():
-            for (p, rows), old in zip(own, before, strict=True):
-                p.copy_(torch.where(rows.view(-1, *[1] * (p.dim() - 1)), old, p))
+        step = self._step_total if self.cfg.extreme_test == "total" else self._step_split
+        extreme, actor_loss_t = step(obs, w, alpha, log_alpha, (err1, err2), critic_loss_t)
 
         with torch.no_grad():
+            if self.cfg.log_alpha_max is not None:  # the official max_log_alpha
+                self.log_alpha.clamp_(max=self.cfg.log_alpha_max)
             src = [p for p in self.critic.parameters()]
             dst = [p for p in self.critic_target.parameters()]
             torch._foreach_lerp_(dst, src, self.cfg.tau)
@@ -365,6 +430,110 @@ class MultiTaskSAC(nn.Module):
             "alpha": alpha,
             "extreme": extreme,
         }
+
+    def _used_log_alpha(self) -> Tensor:
+        """log α as the losses use it: floored at ``log_alpha_min``, as the official code's
+        ``_get_log_alpha`` does, so that a log α below the floor gets no gradient."""
+        floor = self.cfg.log_alpha_min
+        return self.log_alpha if floor is None else self.log_alpha.clamp(min=floor)
+
+    def _keep(self, extreme: Tensor) -> Tensor:
+        """The tasks whose losses count: all but the extreme ones, where the variant masks."""
+        return ~extreme if self.masks_extremes else torch.ones_like(extreme)
+
+    def _policy_sample(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """A reparameterised action, its log-probability and min(Q1, Q2) of it; the critic
+        gets no gradient (the actor's loss needs only dQ/da) and sees W detached."""
+        new_action, log_prob = self.actor.sample(obs, w)
+        with _frozen(self.critic):
+            pq1, pq2 = self.critic(obs, new_action, w.detach())
+        return new_action, log_prob, torch.min(pq1, pq2)
+
+    def _step_split(self, obs: Tensor, w: Tensor, alpha: Tensor, log_alpha: Tensor,
+                    errors: tuple[Tensor, Tensor], critic_loss_t: Tensor) -> tuple[Tensor, Tensor]:
+        """``extreme_test = split``: the critic loss is tested against ε and stepped first; the
+        actor loss, from the stepped critic, is tested next (|loss| > ε), and masks the
+        actor, α and the actor's share of W. Returns the extreme tasks and the actor loss."""
+        batch_size = obs.shape[1]
+        extreme = self.is_extreme(critic_loss_t)
+        keep = self._keep(extreme)
+        n_keep = keep.sum().clamp(min=1) * batch_size
+        # Masking the per-sample errors (not the task losses) keeps an exploded task's
+        # inf/NaN out of the backward pass: its gradient is exactly zero.
+        k = keep[:, None]
+        critic_loss = sum(torch.where(k, err, 0).pow(2).sum() for err in errors) / n_keep
+
+        if self.composition_opt is not None:
+            self.composition_opt.zero_grad(set_to_none=True)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        _, log_prob, q = self._policy_sample(obs, w)
+        actor_terms = alpha[:, None] * log_prob - q
+        actor_loss_t = actor_terms.detach().mean(1)
+        critic_extreme, extreme = extreme, extreme | self.is_extreme(actor_loss_t.abs())
+        keep_actor = self._keep(extreme)[:, None]
+        n_keep_actor = keep_actor.sum().clamp(min=1) * batch_size
+        actor_loss = torch.where(keep_actor, actor_terms, 0).sum() / n_keep_actor
+        entropy_gap = torch.where(keep_actor, log_prob.detach() + self.target_entropy, 0)
+        alpha_loss = -(log_alpha[:, None] * entropy_gap).sum() / n_keep_actor
+
+        if self.actor_opt is not None:  # None when paco extend freezes the whole actor
+            self.actor_opt.zero_grad(set_to_none=True)
+        self.alpha_opt.zero_grad(set_to_none=True)
+        (actor_loss + alpha_loss).backward()
+        self._step_sitting_out([self.actor_opt, self.alpha_opt, self.composition_opt],
+                               critic_extreme, extreme)
+        return extreme, actor_loss_t
+
+    def _step_total(self, obs: Tensor, w: Tensor, alpha: Tensor, log_alpha: Tensor,
+                    errors: tuple[Tensor, Tensor], critic_loss_t: Tensor) -> tuple[Tensor, Tensor]:
+        """``extreme_test = total``, as the official code: every loss from the same networks,
+        each task's critic, actor and α losses tested together against ε, every term of an
+        extreme task masked, one backward pass. The actor loss has ALF's form: its gradient
+        is that of -Q, its value 0.5 |dQ/da|² (+ α log π), which is what the test adds up.
+        Returns the extreme tasks and the actor loss as `_step_split` reports it."""
+        batch_size = obs.shape[1]
+        new_action, log_prob, q = self._policy_sample(obs, w)
+        (dq_da,) = torch.autograd.grad(q.sum(), new_action)
+        to_target = (dq_da + new_action).detach() - new_action
+        entropy_gap = log_prob.detach() + self.target_entropy
+        actor_t = (0.5 * to_target.pow(2).sum(-1) + alpha[:, None] * log_prob).detach().mean(1)
+        alpha_t = -(log_alpha.detach()[:, None] * entropy_gap).mean(1)
+        extreme = self.is_extreme(CRITIC_SHARE * critic_loss_t + actor_t + alpha_t)
+        k = self._keep(extreme)[:, None]
+        n_keep = k.sum().clamp(min=1) * batch_size
+        # Each term is masked before its square or product, as in `_step_split`.
+        loss = (sum(torch.where(k, err, 0).pow(2).sum() for err in errors)
+                + 0.5 * torch.where(k[..., None], to_target, 0).pow(2).sum()
+                + (alpha[:, None] * torch.where(k, log_prob, 0)).sum()
+                - (log_alpha[:, None] * torch.where(k, entropy_gap, 0)).sum()) / n_keep
+
+        optimizers = list(self.optimizers().values())
+        for opt in optimizers:
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self._step_sitting_out(optimizers, extreme, extreme)
+        return extreme, (alpha[:, None] * log_prob - q).detach().mean(1)
+
+    def _step_sitting_out(self, optimizers: list[torch.optim.Optimizer | None],
+                          w_rows: Tensor, alpha_rows: Tensor) -> None:
+        """Step the optimisers, then put back the W rows and temperatures of masked tasks.
+
+        Where a task's own parameter got no gradient at all (its w when its losses were
+        masked, its α when its actor loss was), Adam's momentum would still move it. Those
+        rows are put back, so the task really sits the update out.
+        """
+        own = [(p, rows) for p, rows in ((self.composition, w_rows), (self.log_alpha, alpha_rows))
+               if isinstance(p, nn.Parameter) and self.masks_extremes]
+        before = [p.detach().clone() for p, _ in own]
+        for opt in optimizers:
+            if opt is not None:
+                opt.step()
+        with torch.no_grad():
+            for (p, rows), old in zip(own, before, strict=True):
+                p.copy_(torch.where(rows.view(-1, *[1] * (p.dim() - 1)), old, p))
 
     @torch.no_grad()
     def reset_extreme_tasks(self, extreme: Tensor) -> None:
@@ -409,11 +578,8 @@ class NumpyActor:
 
     def views(self) -> list[np.ndarray]:
         """W (or the one-hot table), then the actor network's parameters in module order."""
-        net = self.agent.actor.net
-        layers = net.layers if isinstance(net, CompositionalMLP) else [
-            m for m in net.net if isinstance(m, nn.Linear)]
         tensors = [self.agent.composition]
-        for layer in layers:
+        for layer in linear_layers(self.agent.actor.net):
             tensors += (layer.weight, layer.bias)
         key = [(t.data_ptr(), t.shape) for t in tensors]
         if key != self._key:
@@ -434,8 +600,9 @@ class NumpyActor:
                 x = x @ weight.T + bias
             if i < len(layers) - 1:
                 np.maximum(x, 0, out=x)
-        a = self.agent.actor.action_dim
-        return x[:, :a], squash_log_std(x[:, a:], np.tanh)
+        actor = self.agent.actor
+        a = actor.action_dim
+        return x[:, :a], actor_log_std(x[:, a:], actor.std_transform, np.tanh)
 
     def sample(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """tanh(mean + std · ε), ε ~ N(0, 1) from ``rng``: `Actor.sample`'s action."""

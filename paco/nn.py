@@ -12,9 +12,20 @@ K groups and their outputs are mixed.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
+
+GroupInit = Callable[[Tensor, Tensor], None]
+"""Fills one parameter group in place: its weight ``(in, out)`` and its bias ``(out,)``."""
+
+
+def linear_default_init(weight: Tensor, bias: Tensor) -> None:
+    """What nn.Linear draws: weight and bias uniform in ±1/√fan_in."""
+    bound = 1.0 / math.sqrt(weight.shape[0])
+    weight.uniform_(-bound, bound)
+    bias.uniform_(-bound, bound)
 
 
 def _ordered_sum(w: Tensor, groups: Tensor) -> Tensor:
@@ -53,12 +64,13 @@ class CompositionalLinear(nn.Module):
     def num_groups(self) -> int:
         return self.weight.shape[0]
 
-    def reset_parameters(self) -> None:
-        """Identical initialisation (A.2.1): draw one group as nn.Linear would, copy it K times."""
-        bound = 1.0 / math.sqrt(self.in_features)
+    def reset_parameters(self, init: GroupInit = linear_default_init) -> None:
+        """Identical initialisation (A.2.1): draw one group with ``init`` (by default as
+        nn.Linear would), copy it K times."""
         with torch.no_grad():
-            first_w = torch.empty(self.in_features, self.out_features).uniform_(-bound, bound)
-            first_b = torch.empty(self.out_features).uniform_(-bound, bound)
+            first_w = torch.empty(self.in_features, self.out_features)
+            first_b = torch.empty(self.out_features)
+            init(first_w, first_b)
             self.weight.copy_(first_w.expand_as(self.weight))
             self.bias.copy_(first_b.expand_as(self.bias))
 

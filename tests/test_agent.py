@@ -13,9 +13,10 @@ from paco.config import AgentConfig
 T, K, B = 3, 4, 16
 
 
-def make_agent(variant: str = "paco", seed: int = 0) -> MultiTaskSAC:
+def make_agent(variant: str = "paco", seed: int = 0, **settings) -> MultiTaskSAC:
     torch.manual_seed(seed)
-    cfg = AgentConfig(variant=variant, num_groups=K, hidden=(16, 16), batch_size=T * B)
+    cfg = AgentConfig(variant=variant, num_groups=K, hidden=(16, 16), batch_size=T * B,
+                      **settings)
     return MultiTaskSAC(cfg, T, obs_dim=39, action_dim=4)
 
 
@@ -46,7 +47,7 @@ def test_shapes_and_stats():
     assert set(stats) == {"critic_loss", "actor_loss", "alpha", "extreme"}
     assert stats["critic_loss"].shape == (T,) and not stats["extreme"].any()
     torch.testing.assert_close(stats["alpha"], torch.ones(T))  # init_alpha = 1
-    assert agent.target_entropy == -4.0
+    assert agent.target_entropy == pytest.approx(4 * math.log(0.2))  # ALF's default, -6.44
 
 
 def test_log_prob_matches_torch_distributions():
@@ -134,7 +135,7 @@ def test_reset_task_steps_no_further_than_the_learning_rate_late_in_a_run():
 @pytest.mark.parametrize("variant", ["paco", "maskout"])
 def test_masked_task_sits_the_update_out(variant):
     """Momentum from earlier updates must not move a masked task's own w and α."""
-    agent = make_agent(variant)
+    agent = make_agent(variant, log_alpha_max=None)  # no α resting at the ceiling
     for _ in range(5):
         agent.update(make_batch())
     w, log_alpha = agent.composition.detach().clone(), agent.log_alpha.detach().clone()
@@ -148,7 +149,7 @@ def test_masked_task_sits_the_update_out(variant):
 
 
 def test_a_task_masked_for_its_actor_loss_only_keeps_its_critic_gradient_on_w():
-    agent = make_agent("maskout")
+    agent = make_agent("maskout", extreme_test="split", log_alpha_max=None)
     with torch.no_grad():
         agent.log_alpha[1] = 15.0  # α ≈ 3e6: task 1's actor loss passes ε, its critic's does not
     batch = {**make_batch(), "done": torch.ones(T, B)}  # targets are rewards, free of α
@@ -162,7 +163,7 @@ def test_a_task_masked_for_its_actor_loss_only_keeps_its_critic_gradient_on_w():
 
 def test_tasks_start_identical():
     """Identical groups (A.2.1) and rows of W that sum to 1: every task's θ is the same."""
-    agent = make_agent("paco")
+    agent = make_agent("paco", composition_init="row_sum_one")
     torch.testing.assert_close(agent.composition.sum(1), torch.ones(T))
     assert agent.composition.std(0).min() > 0  # the rows differ, so the groups can specialise
     obs = torch.randn(1, 5, 39).expand(T, -1, -1)
@@ -206,8 +207,12 @@ def test_target_critic_moves_by_tau():
 
 
 def test_learning_fits_the_critic_to_a_fixed_batch():
-    """With terminal transitions the target is the reward itself, so the critic must fit it."""
-    agent = make_agent()
+    """With terminal transitions the target is the reward itself, so the critic must fit it.
+
+    paco's earlier init: under the official one (zero biases, critic output ±0.003, W rows
+    N(0, 1)), one of these three tasks fits far slower on this tiny batch (0.85 of its
+    first loss after 200 updates)."""
+    agent = make_agent(init="torch", composition_init="row_sum_one")
     batch = {**make_batch(), "done": torch.ones(T, B)}
     first = agent.update(batch)["critic_loss"]
     for _ in range(200):
