@@ -35,7 +35,7 @@ from paco.checkpoint import (
     run_dir_of,
     save_checkpoint,
 )
-from paco.config import EVAL_SEED, TrainConfig, from_dict
+from paco.config import EVAL_SEED, TrainConfig, from_dict, replay_capacity
 from paco.envs import make_vector_env, resolve_tasks, short_name
 from paco.errors import PacoError
 from paco.evaluate import evaluate
@@ -293,7 +293,7 @@ def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
     episodes = opts.eval_episodes or config.eval_episodes
     batch = max(1, config.agent.batch_size // len(tasks))
     budget = opts.search_steps + (opts.grow_steps if opts.grow_groups else 0)
-    capacity = max(1, min(config.buffer_size // len(tasks), budget))
+    capacity = max(1, min(replay_capacity(config, len(tasks)), budget))
     all_tasks = tasks + new_tasks
 
     success, probe = success_table(agent, config, tasks, episodes)

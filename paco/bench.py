@@ -483,22 +483,28 @@ def _projected_hours(base: TrainConfig, runs: list[dict[str, Any]], explore: int
                      learn: int) -> float:
     """The preset's full run, from the short runs' median cost of each phase.
 
-    Per vector step: env, store and loop overhead in every step, act, sample and update in
-    learning steps; evaluation per evaluated episode step (one episode per short run).
+    Per vector step: env, store and loop overhead in every step, sample and update in
+    learning steps, act in every step where the warm-up acts with the policy and in learning
+    steps where it acts uniformly; evaluation per evaluated episode step (one episode per
+    short run).
     """
     tasks = _num_tasks(base)
 
     def med(phase: str) -> float:
         return statistics.median(run["timings"].get(phase, 0.0) for run in runs)
 
+    policy_warmup = base.warmup_actions == "policy"
     every = (med("env") + med("store") + med("other")) / (explore + learn)
-    learning = (med("act") + med("sample") + med("update")) / learn
+    act = med("act") / (explore + learn if policy_warmup else learn)
+    learning = (med("sample") + med("update")) / learn
     eval_step = med("eval") / base.env.episode_length
     total = -(-base.total_steps // tasks)
     learn_total = max(0, total - base.exploration_steps)
+    acting = total if policy_warmup else learn_total
     evals = base.total_steps // base.eval_every
     eval_steps = evals * base.eval_episodes * base.env.episode_length
-    return (total * every + learn_total * learning + eval_steps * eval_step) / 3600
+    return (total * every + acting * act + learn_total * learning
+            + eval_steps * eval_step) / 3600
 
 
 # ----------------------------------------------------------------------------- trained

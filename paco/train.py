@@ -43,7 +43,7 @@ from paco.checkpoint import (
     save_checkpoint,
     selection_of,
 )
-from paco.config import TrainConfig, from_dict, to_dict, validate
+from paco.config import TrainConfig, from_dict, replay_capacity, to_dict, validate
 from paco.envs import (
     ACTION_DIM,
     OBS_DIM,
@@ -394,8 +394,8 @@ def train(
     np_rng = seed_everything(config.seed)
 
     agent = MultiTaskSAC(config.agent, num_tasks, OBS_DIM, ACTION_DIM)
-    capacity = max(1, config.buffer_size // num_tasks)
-    buffer = TaskReplayBuffer(num_tasks, capacity, OBS_DIM, ACTION_DIM, device)
+    buffer = TaskReplayBuffer(num_tasks, replay_capacity(config, num_tasks), OBS_DIM, ACTION_DIM,
+                              device)
     metrics = MetricsLog(run_dir / METRICS_FILE)
     env_steps = updates = 0
     if ckpt is not None:
@@ -467,7 +467,7 @@ def train(
         while vstep < total_vsteps and stop.signum is None:
             if (vstep + 1) % config.env.episode_length == 0:
                 pre_reset_env_rng = env_rng_state(envs)  # this step ends every episode
-            if vstep < config.exploration_steps:
+            if vstep < config.exploration_steps and config.warmup_actions == "uniform":
                 actions = np_rng.uniform(-1.0, 1.0, (num_tasks, ACTION_DIM)).astype(np.float32)
             else:
                 actions = agent.explore(obs, np_rng)
