@@ -116,8 +116,8 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     """Replay capacity summed over all tasks; used only when ``buffer_per_task`` is 0."""
     buffer_per_task: int = 1_000_000
-    """Replay capacity of each task (the official code keeps 1M per env, one env per task);
-    0: ``buffer_size // tasks``, how runs made before this key were sized."""
+    """Replay capacity of each task (the official code keeps 1M per env, with as many envs as
+    tasks); 0: ``buffer_size // tasks``, how runs made before this key were sized."""
     eval_every: int = 200_000
     """Evaluate (and checkpoint) every this many total env steps."""
     eval_episodes: int = 10
