@@ -32,11 +32,17 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from paco.agent import MASKED_STREAK_WARNING, Actor, MultiTaskSAC, TwinCritic, one_blas_thread
+from paco.agent import (
+    MASKED_STREAK_WARNING,
+    Actor,
+    MultiTaskSAC,
+    TwinCritic,
+    build_network,
+    one_blas_thread,
+)
 from paco.buffer import TaskReplayBuffer
 from paco.config import AgentConfig, EnvConfig
 from paco.envs import ACTION_DIM, OBS_DIM, make_vector_env, true_next_obs
-from paco.nn import CompositionalMLP
 
 STAGE_EXTREME_LOSS = math.inf
 """ε in a stage's one-task view: only non-finite losses are masked (see the module doc)."""
@@ -45,8 +51,8 @@ LOSS_WINDOW = 100
 
 
 class NewTaskCritic(nn.Module):
-    """The new task's own critic in a stage: a twin critic of the shared one's widths with a
-    single parameter group, freshly initialised, used with the code [1] whatever w it is given.
+    """The new task's own critic in a stage: a twin critic of the agent's widths with a single
+    parameter group, freshly initialised, used with the code [1] whatever w it is given.
 
     A new task starts with a critic of its own, as a task trained from scratch does, not
     with the shared critic composed at the best subspace point: that one predicts the old
@@ -56,20 +62,15 @@ class NewTaskCritic(nn.Module):
     becomes the new groups of the shared critic (see `_grow_and_train`).
     """
 
-    def __init__(self, shared: TwinCritic) -> None:
+    def __init__(self, cfg: AgentConfig) -> None:
         super().__init__()
-        self.critic = TwinCritic(*(_one_group_like(q) for q in (shared.q1, shared.q2)))
+        one = replace(cfg, num_groups=1)  # drawn as the agent's critics are (``cfg.init``)
+        self.critic = TwinCritic(*(build_network(one, 1, OBS_DIM + ACTION_DIM, 1, "critic")
+                                   for _ in range(2)))
 
     def forward(self, obs: Tensor, action: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         code = torch.ones(*w.shape[:-1], 1, dtype=w.dtype, device=w.device)
         return self.critic(obs, action, code)
-
-
-def _one_group_like(net: CompositionalMLP) -> CompositionalMLP:
-    """A freshly initialised compositional MLP of ``net``'s widths with one group."""
-    layers = list(net.layers)
-    hidden = [layer.out_features for layer in layers[:-1]]
-    return CompositionalMLP(layers[0].in_features, hidden, layers[-1].out_features, 1)
 
 
 def task_view(cfg: AgentConfig, actor: Actor, critic: nn.Module, w: Tensor,

@@ -94,7 +94,7 @@ def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: S
 def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, scorer: Scorer,
               learner: TaskLearner, bar: tqdm) -> None:
     """SAC on the new task: the actor trains w_new only, with a critic of the task's own."""
-    critic = NewTaskCritic(agent.critic)
+    critic = NewTaskCritic(agent.cfg)
     view = task_view(agent.cfg, result.actor, critic, result.w, result.log_alpha)
 
     def evaluate(step: int) -> bool:

@@ -96,7 +96,7 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
     or a fresh one (see `NewTaskCritic`)."""
     k, groups = agent.cfg.num_groups, opts.grow_groups
     actor = grow(agent.actor, found.w, groups)
-    own = (found.critic or NewTaskCritic(agent.critic)).critic  # one group, used with code [1]
+    own = (found.critic or NewTaskCritic(agent.cfg)).critic  # one group, used with code [1]
     critic = grow(agent.critic, torch.ones(1), groups, source=own)
     w = torch.zeros(k + groups)
     w[k] = 1.0
