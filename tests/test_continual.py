@@ -391,12 +391,17 @@ def _large_value_base(smoke: Path, tmp_path: Path, shift: float = 1e5) -> Path:
     return run
 
 
-def test_extend_learns_on_a_base_whose_loss_starts_above_epsilon(smoke, tmp_path):
+def test_extend_learns_on_a_base_whose_loss_starts_above_epsilon(smoke, tmp_path, capsys):
     base = _large_value_base(smoke, tmp_path)
     out = tmp_path / "ext"
     record = _extend(base, out, "--new-task", "reach-wall-v3", "--search-steps", "120",
                      "--grow-steps", "120", "--eval-every", "40", "--threshold", "1",
                      "--eval-episodes", "1")
+    # --no-progress still says what happens: a line per phase and per evaluation, in order
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("[1/1] reach-wall")]
+    said = [ln.split(": ", 1)[1].split(" ")[0] for ln in lines]
+    assert said == ["candidates", "gradient", "search", "search", "search", "search", "growth",
+                    "growth", "growth", "growth", "growth"], lines
     stage = record["stages"][0]
     search, growth = stage["search"], stage["growth"]
     eps = preset("smoke").agent.extreme_loss_threshold
