@@ -111,8 +111,11 @@ class LogConfig:
     """Env steps (all tasks) between points of the training curves; evaluations log at
     their own steps."""
     tensorboard: bool = True
+    """Write TensorBoard event files in ``RUN/tb/`` (``--no-tensorboard``: none)."""
     wandb: bool = False
+    """Log the same curves to Weights & Biases (``--wandb``; needs the ``wandb`` extra)."""
     wandb_project: str = "paco"
+    """W&B project the run goes to."""
     wandb_group: str = ""
     """W&B run group (``paco sweep`` sets it to the sweep's name); empty for none."""
 

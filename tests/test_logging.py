@@ -8,7 +8,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import pytest
@@ -17,7 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from paco.checkpoint import run_checkpoints
 from paco.cli import main
-from paco.config import preset
+from paco.config import LogConfig, field_docs, preset
 from paco.train import train
 
 TASKS = ("reach-v3", "push-v3")
@@ -96,6 +96,17 @@ def test_resume_continues_the_curves_with_no_step_twice_or_missing(tmp_path):
     legacy = plugin_event_accumulator.EventAccumulator(str(run / "tb"), size_guidance={"tensors": 0})
     legacy.Reload()
     assert [e.step for e in legacy.Tensors("perf/env_steps_per_s")] == list(range(50, 801, 50))
+
+
+def test_help_lists_and_documents_every_log_key(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = capsys.readouterr().out
+    docs = {name: doc for name, _, _, doc in field_docs() if name.startswith("log.")}
+    assert set(docs) == {f"log.{f.name}" for f in fields(LogConfig)}
+    for name, doc in docs.items():
+        assert name in out and doc, name
+    assert "RUN/tb/" in out and "--wandb" in out
 
 
 def test_no_tensorboard_writes_no_tb_folder(tmp_path):
