@@ -66,9 +66,10 @@ def test_log_prob_matches_torch_distributions():
     torch.testing.assert_close(log_prob, expected)
 
 
-def test_entropy_and_q_mean_are_batch_means_of_the_networks_the_update_starts_from():
-    agent, batch = make_agent(), make_batch()
-    before = make_agent()  # the same weights: same seed
+@pytest.mark.parametrize("extreme_test", ["total", "split"])
+def test_entropy_and_q_mean_are_batch_means_of_the_networks_the_update_starts_from(extreme_test):
+    agent, batch = make_agent(extreme_test=extreme_test), make_batch()
+    before = make_agent(extreme_test=extreme_test)  # the same weights: same seed
     torch.manual_seed(7)
     stats = agent.update(batch)
     with torch.no_grad():

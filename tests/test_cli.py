@@ -140,6 +140,7 @@ COUNT_OPTIONS = [
     (["extend", "--new-task", "reach-v3"], "--grow-groups"),
     (["eval"], "--episodes"), (["analyze"], "--video-size"), (["bench"], "--repeats"),
     (["sweep"], "--max-retries"), (["sweep"], "--steps"),
+    (["train"], "--log-every"), (["sweep"], "--log-every"),
 ]
 
 

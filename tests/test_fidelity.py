@@ -37,6 +37,7 @@ from paco.config import (
     LEGACY,
     PRESETS,
     AgentConfig,
+    LogConfig,
     TrainConfig,
     apply_overrides,
     flatten,
@@ -168,8 +169,10 @@ def legacy_run(tmp_path):
 def test_a_run_from_before_the_keys_loads_evaluates_and_resumes(legacy_run, capsys):
     saved = json.loads((legacy_run / "config.json").read_text())["config"]
     assert "std_transform" not in saved["agent"] and "buffer_per_task" not in saved
+    assert "log" not in saved  # from before the training curves too
     config = read_run_config(legacy_run)
     assert {k: flat(config)[k] for k in LEGACY} == LEGACY
+    assert config.log == LogConfig()
     policy = paco.load(legacy_run)
     assert policy.agent.actor.std_transform == "tanh" and policy.agent.target_entropy == -4.0
     obs = np.zeros((2, OBS_DIM), np.float32)
