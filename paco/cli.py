@@ -54,6 +54,8 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
             "  the official code's settings where the appendix gives none; see README)\n"
             "  quick: reach, handle-press, window-close; about 17 minutes on a 2-core CPU\n"
             "  quick-official: quick with the official code's settings, as paper has them\n"
+            "  transfer: reach, door-open, drawer-open (fixed goals), the base of the paper's\n"
+            "    transfer experiment; 1.2M steps\n"
             "  smoke: a few hundred steps, for tests\n"
             "  quick and smoke keep paco's earlier values of the keys in README's table of\n"
             "  the official settings (Presets)\n\n"

@@ -277,6 +277,18 @@ OFFICIAL: dict[str, Any] = {
     k: v for k, v in flatten(dataclasses.asdict(TrainConfig())).items() if k in LEGACY}
 """The official code's value of every `LEGACY` key: the defaults, which the paper preset has."""
 PRESETS["quick-official"] = _apply(PRESETS["quick"], OFFICIAL)
+# The paper's transfer base set (A.3.1), with the official settings, for
+# `paco extend --new-task drawer-close-v2`. Fixed goals (MT10-fixed, the setting of the
+# paper's W figures): with random goals this set learned only reach in 240k steps here.
+PRESETS["transfer"] = TrainConfig(
+    env=EnvConfig(tasks=("reach-v3", "door-open-v3", "drawer-open-v3"), goals="fixed"),
+    agent=AgentConfig(num_groups=3, hidden=(128, 128), batch_size=384),
+    total_steps=1_200_000,
+    exploration_steps=1500,
+    buffer_per_task=400_000,
+    eval_every=60_000,
+    eval_episodes=10,
+)
 
 
 def preset(name: str) -> TrainConfig:
