@@ -55,7 +55,7 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
             "  quick: reach, handle-press, window-close; about 17 minutes on a 2-core CPU\n"
             "  quick-official: quick with the official code's settings, as paper has them\n"
             "  transfer: reach, door-open, drawer-open (fixed goals), the base of the paper's\n"
-            "    transfer experiment; 1.2M steps\n"
+            "    transfer experiment; 1.8M steps\n"
             "  smoke: a few hundred steps, for tests\n"
             "  quick and smoke keep paco's earlier values of the keys in README's table of\n"
             "  the official settings (Presets)\n\n"

@@ -283,9 +283,9 @@ PRESETS["quick-official"] = _apply(PRESETS["quick"], OFFICIAL)
 PRESETS["transfer"] = TrainConfig(
     env=EnvConfig(tasks=("reach-v3", "door-open-v3", "drawer-open-v3"), goals="fixed"),
     agent=AgentConfig(num_groups=3, hidden=(128, 128), batch_size=384),
-    total_steps=1_200_000,
+    total_steps=1_800_000,
     exploration_steps=1500,
-    buffer_per_task=400_000,
+    buffer_per_task=600_000,
     eval_every=60_000,
     eval_episodes=10,
 )
