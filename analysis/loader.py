@@ -25,7 +25,7 @@ from paco.checkpoint import (
     resolve_checkpoint,
     run_dir_of,
 )
-from paco.config import TrainConfig, from_dict
+from paco.config import TrainConfig, from_dict, variant_name
 from paco.envs import BENCHMARKS, short_name
 from paco.errors import PacoError
 from paco.policy import Policy, load
@@ -82,7 +82,7 @@ class Run:
 
     @property
     def variant(self) -> str:
-        return self.config.agent.variant
+        return variant_name(self.config.agent)
 
     @property
     def method(self) -> str:
@@ -91,7 +91,7 @@ class Run:
     @property
     def num_groups(self) -> int | None:
         """K; None for ``mtsac``, whose one-hot composition has no parameter groups."""
-        return None if self.variant == "mtsac" else self.config.agent.num_groups
+        return None if self.config.agent.network == "onehot" else self.config.agent.num_groups
 
     @property
     def seed(self) -> int:
@@ -216,7 +216,7 @@ class Checkpoint:
 
     @property
     def variant(self) -> str:
-        return self.policy.config.agent.variant
+        return variant_name(self.policy.config.agent)
 
     @property
     def grown_groups(self) -> range:

@@ -72,9 +72,10 @@ def load_base(path: Path) -> Base:
         config = from_dict(ckpt["config"])
     except (KeyError, TypeError):
         raise PacoError(f"{file} has no readable config; it was not written by paco train") from None
-    if config.agent.variant == "mtsac":
-        raise PacoError(f"{file} is a mtsac checkpoint (one plain MLP, no parameter groups); "
-                        "paco extend needs a compositional one (variant paco, maskout or vanilla)")
+    if config.agent.network != "compositional":
+        raise PacoError(f"{file} is a {config.agent.network} (mtsac) checkpoint, with no parameter "
+                        "groups; paco extend needs a compositional one (variant paco, maskout or "
+                        "vanilla)")
     return Base(file, ckpt, config, agent_from_checkpoint(ckpt, file))
 
 

@@ -38,11 +38,11 @@ from paco.agent import (
     MultiTaskSAC,
     TwinCritic,
     build_network,
-    one_blas_thread,
 )
 from paco.buffer import TaskReplayBuffer
 from paco.config import AgentConfig, EnvConfig
 from paco.envs import ACTION_DIM, OBS_DIM, make_vector_env, true_next_obs
+from paco.fastpath import one_blas_thread
 
 STAGE_EXTREME_LOSS = math.inf
 """ε in a stage's one-task view: only non-finite losses are masked (see the module doc)."""

@@ -4,10 +4,12 @@ The actor and the twin critics are MLPs of compositional layers. One composition
 W (T × K) holds a row w_τ per task and is shared by all three networks; it has its own Adam
 optimiser. Every tensor in an update is batched by task: observations are ``(T, B, 39)``.
 
-Variants: ``paco`` masks tasks whose loss exceeds ε out of the update and resets their w to a
-random convex combination of the healthy tasks' w; ``maskout`` only masks; ``vanilla`` does
-neither; ``mtsac`` is the Multi-Task SAC baseline, one plain MLP with the task one-hot in its
-input (W is then the fixed identity).
+Two settings make the paper's variants. ``agent.network``: ``compositional`` (PaCo) or
+``onehot``, the Multi-Task SAC baseline, one plain MLP with the task one-hot in its input
+(W is then the fixed identity). ``agent.extreme_loss``: ``mask_reset`` masks tasks whose loss
+exceeds ε out of the update and resets their w to a random convex combination of the
+healthy tasks' w; ``mask`` only masks; ``off`` does neither. Speed code (acting in NumPy,
+threads, CUDA graphs) lives in `paco.fastpath`.
 """
 
 from __future__ import annotations
@@ -15,24 +17,18 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-import warnings
 from collections.abc import Callable, Iterator
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from threadpoolctl import ThreadpoolController
 from torch import Tensor, nn
 
 from paco.config import AgentConfig
-from paco.nn import CompositionalLinear, CompositionalMLP, GroupInit, OneHotMLP
+from paco.fastpath import NumpyActor, flush_subnormals, threads_for
+from paco.nn import NETWORKS, CompositionalLinear, GroupInit, actor_log_std, linear_layers
 
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-"""The range into which the ``tanh`` std transform squashes the log-std."""
-CLIPPED_LOG_STD_MIN, CLIPPED_LOG_STD_MAX = -10.0, 2.0
-"""The official ``clipped_exp(clip_value_min=-10, clip_value_max=2)`` bounds of the log-std."""
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0
 """The bounds of every action dimension (the tanh-Gaussian's, and Meta-World's)."""
 TARGET_ENTROPY_MIN_PROB = 0.1
@@ -52,31 +48,19 @@ TRUNCATED_NORMAL_STD = 0.87962566
 MASKED_STREAK_WARNING = 1000
 """Consecutive masked updates of a task after which `paco train` and `paco extend` warn that
 it is not learning."""
-SMALL_WORK = 1 << 25
-"""Multiply-adds per layer (samples × widest layer²) up to which `MultiTaskSAC.act` and
-`MultiTaskSAC.update` run their CPU ops on one thread: such ops are too small to gain from
-more, and on a busy machine every parallel region can wait milliseconds for a core. The
-`quick` preset (384 × 128²) falls under it; at 384 × 256² on an idle 2-core CPU, training
-ran at 163 env steps/s on one thread against 101 on two."""
+def composition_width(cfg: AgentConfig, num_tasks: int) -> int:
+    """W's columns: K for a compositional network, T (the one-hot codes) for ``onehot``."""
+    return num_tasks if cfg.network == "onehot" else cfg.num_groups
 
 
 def build_network(cfg: AgentConfig, num_tasks: int, in_dim: int, out_dim: int,
                   role: str) -> nn.Module:
-    """The ``actor`` or a ``critic`` network of the variant, initialised per ``cfg.init``."""
-    if cfg.variant == "mtsac":
-        net: nn.Module = OneHotMLP(in_dim, list(cfg.hidden), out_dim, num_tasks)
-    else:
-        net = CompositionalMLP(in_dim, list(cfg.hidden), out_dim, cfg.num_groups)
+    """The ``actor`` or a ``critic`` network of ``cfg.network`` (see `paco.nn.NETWORKS`),
+    initialised per ``cfg.init``."""
+    net = NETWORKS[cfg.network](in_dim, list(cfg.hidden), out_dim, composition_width(cfg, num_tasks))
     if cfg.init == "official":
         official_init(net, role)
     return net
-
-
-def linear_layers(net: nn.Module) -> list[nn.Module]:
-    """The Linear (or compositional) layers of a `CompositionalMLP` or `OneHotMLP`, in order."""
-    if isinstance(net, CompositionalMLP):
-        return list(net.layers)
-    return [m for m in net.net if isinstance(m, nn.Linear)]
 
 
 def _xavier_uniform(weight: Tensor) -> None:
@@ -128,15 +112,6 @@ def official_init(net: nn.Module, role: str) -> None:
         else:
             with torch.no_grad():
                 init(layer.weight.T, layer.bias)  # nn.Linear stores (out, in)
-
-
-def actor_log_std(raw: Any, transform: str, tanh: Callable[[Any], Any]) -> Any:
-    """The actor's log-std from its raw output, for the torch path (``torch.tanh``) and the
-    NumPy one (``np.tanh``) alike: ``clipped_exp`` clamps it to [-10, 2], so that the std is
-    the official exp(clamp(raw, -10, 2)); ``tanh`` maps it smoothly into [-5, 2]."""
-    if transform == "clipped_exp":
-        return raw.clip(CLIPPED_LOG_STD_MIN, CLIPPED_LOG_STD_MAX)
-    return LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (tanh(raw) + 1)
 
 
 def target_entropy_of(setting: float | str, action_dim: int) -> float:
@@ -202,57 +177,6 @@ class TwinCritic(nn.Module):
         return self.q1(x, w).squeeze(-1), self.q2(x, w).squeeze(-1)
 
 
-def flush_subnormals() -> bool:
-    """Make this thread's CPU arithmetic treat subnormal floats as zero (x86 FTZ and DAZ).
-
-    As a run trains, Adam's moments of parameters with tiny or no gradients decay into the
-    subnormal range (below 1.2e-38), and each operation on such a value costs tens to
-    hundreds of cycles on x86: a trained quick-size agent's update ran 35 % slower than a
-    fresh one's. Flushing them to zero changes results only in those last bits, and runs
-    still repeat exactly from a seed. The flags belong to a thread: NumPy (`NumpyActor`) and
-    MuJoCo, which run in the calling thread, flush too, and threads started later, such as
-    torch's intra-op workers, inherit them. That is why this runs when `paco.agent` is first
-    imported, before torch's worker threads exist. Returns whether torch's workers flush
-    too (False where they were started before, by torch work done ahead of importing paco).
-    """
-    if not torch.set_flush_denormal(True):  # a CPU without FTZ/DAZ: nothing to do
-        return True
-    # 1.5e-39 from its bits (a float literal would already be flushed as it is converted),
-    # on enough elements that torch splits the multiplication over its worker threads
-    subnormal = torch.full((1 << 17,), 1 << 20, dtype=torch.int32).view(torch.float32)
-    return not bool((subnormal * 1.0).any())
-
-
-if not flush_subnormals():
-    warnings.warn("torch's CPU worker threads were started before paco was imported, so they keep "
-                  "slow subnormal arithmetic; import paco before running torch work", stacklevel=2)
-
-
-@contextlib.contextmanager
-def _one_thread() -> Iterator[None]:
-    """torch's CPU ops on one thread inside the block."""
-    threads = torch.get_num_threads()
-    if threads == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
-
-
-def one_blas_thread() -> contextlib.AbstractContextManager[Any]:
-    """The BLAS bundled with NumPy's wheel on one thread inside the block (torch's threads are
-    left alone). The env loops around `NumpyActor` hold it: at paper size NumPy's OpenBLAS
-    otherwise runs acting on a second, spinning thread that doubles its CPU time for no gain
-    in wall time. A NumPy linked to a shared system BLAS is left as it is."""
-    controller = ThreadpoolController()
-    bundled = [lib.filepath for lib in controller.lib_controllers
-               if "numpy" in Path(lib.filepath).parent.name]
-    return controller.select(filepath=bundled).limit(limits=1)
-
-
 @contextlib.contextmanager
 def _frozen(module: nn.Module) -> Iterator[None]:
     """Parameters that do not require grad inside the block, as they were after it."""
@@ -266,6 +190,34 @@ def _frozen(module: nn.Module) -> Iterator[None]:
             p.requires_grad_(True)
 
 
+@dataclass(frozen=True)
+class Kept:
+    """The tasks whose losses count in an update, and the samples they hold (at least one
+    task's, so that a loss over them is never 0/0)."""
+
+    tasks: Tensor
+    """(T,) bool."""
+    samples: Tensor
+
+    def only(self, x: Tensor) -> Tensor:
+        """``x`` (T, ...) with the other tasks' entries zeroed. Applied before any square or
+        product, so an exploded task's inf/NaN never reaches the backward pass: its gradient
+        is exactly zero."""
+        return torch.where(self.tasks.view(-1, *[1] * (x.dim() - 1)), x, 0)
+
+
+@dataclass(frozen=True)
+class TDErrors:
+    """The twin critics' TD errors on a batch, and the statistics reported of them."""
+
+    errors: tuple[Tensor, Tensor]
+    """Q_i(s, a) - target, (T, B) each."""
+    loss_per_task: Tensor
+    """(T,) mean over the batch of err1² + err2², detached."""
+    q_mean: Tensor
+    """(T,) mean of (Q1 + Q2) / 2, detached."""
+
+
 class MultiTaskSAC(nn.Module):
     """The agent: networks, composition table W, per-task temperatures, and the update."""
 
@@ -274,6 +226,7 @@ class MultiTaskSAC(nn.Module):
         flush_subnormals()  # also in a thread other than the one that imported paco
         self.cfg = cfg
         self.num_tasks = num_tasks
+        self.obs_dim = obs_dim
         self.target_entropy = target_entropy_of(cfg.target_entropy, action_dim)
         net = build_network
         self.actor = Actor(net(cfg, num_tasks, obs_dim, 2 * action_dim, "actor"), action_dim,
@@ -282,7 +235,7 @@ class MultiTaskSAC(nn.Module):
         self.critic = TwinCritic(net(cfg, num_tasks, critic_in, 1, "critic"),
                                  net(cfg, num_tasks, critic_in, 1, "critic"))
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        if cfg.variant == "mtsac":
+        if cfg.network == "onehot":
             self.register_buffer("composition", torch.eye(num_tasks))
         else:
             self.composition = nn.Parameter(
@@ -299,11 +252,11 @@ class MultiTaskSAC(nn.Module):
 
     @property
     def masks_extremes(self) -> bool:
-        return self.cfg.variant in ("paco", "maskout")
+        return self.cfg.extreme_loss in ("mask_reset", "mask")
 
     @property
     def resets_extremes(self) -> bool:
-        return self.cfg.variant == "paco"
+        return self.cfg.extreme_loss == "mask_reset"
 
     def is_extreme(self, loss_per_task: Tensor) -> Tensor:
         """The extreme-loss test (A.2.4), per task: the loss passes ε, or is not finite.
@@ -311,6 +264,12 @@ class MultiTaskSAC(nn.Module):
         With ε = ∞ (``paco extend``'s one-task stages) only NaN and infinite losses are.
         """
         return ~torch.isfinite(loss_per_task) | (loss_per_task > self.cfg.extreme_loss_threshold)
+
+    def keep(self, extreme: Tensor, batch_size: int) -> Kept:
+        """The tasks whose losses count: all but the extreme ones, where ``extreme_loss``
+        masks; every mask in the update is applied through this."""
+        tasks = ~extreme if self.masks_extremes else torch.ones_like(extreme)
+        return Kept(tasks, tasks.sum().clamp(min=1) * batch_size)
 
     def make_optimizers(self) -> None:
         """(Re)build the Adam optimisers over the parameters that currently require grad."""
@@ -337,6 +296,8 @@ class MultiTaskSAC(nn.Module):
         }
         return {k: v for k, v in named.items() if v is not None}
 
+    # ------------------------------------------------------------------ acting
+
     @torch.inference_mode()
     def act(self, obs: Tensor, deterministic: bool = False, noise: Tensor | None = None) -> Tensor:
         """Actions ``(T, B, A)`` for observations ``(T, B, obs_dim)``, one row per task.
@@ -344,7 +305,7 @@ class MultiTaskSAC(nn.Module):
         The same draw as ``actor.sample`` (or ``actor.deterministic``), without its log-prob;
         ``noise`` (the standard normal draw, shaped like the actions) defaults to torch's.
         """
-        with self._threads_for(obs):
+        with threads_for(obs, max(self.cfg.hidden)):
             mean, log_std = self.actor(obs, self.composition)
             if deterministic:
                 return torch.tanh(mean)
@@ -361,10 +322,10 @@ class MultiTaskSAC(nn.Module):
         """Exploration actions ``(T, A)`` for one observation per task ``(T, obs_dim)``.
 
         The draw of `act` with its noise from ``rng`` (which checkpoints save), on any device.
-        On CPU the forward runs in NumPy (see `NumpyActor`).
+        On CPU the forward runs in NumPy where `NumpyActor` computes this actor.
         """
         obs = np.asarray(obs, dtype=np.float32)
-        if self.log_alpha.device.type == "cpu":
+        if self.numpy_actor.matches_torch():
             return self.numpy_actor.sample(obs, rng)
         return self._explore_in_torch(obs, rng)
 
@@ -375,11 +336,7 @@ class MultiTaskSAC(nn.Module):
         x = torch.from_numpy(obs).to(device)[:, None]
         return self.act(x, noise=torch.from_numpy(noise).to(device))[:, 0].cpu().numpy()
 
-    def _threads_for(self, obs: Tensor) -> contextlib.AbstractContextManager[None]:
-        """One CPU thread for work up to `SMALL_WORK` per layer, else torch's setting."""
-        samples = obs.numel() // obs.shape[-1]
-        small = samples * max(self.cfg.hidden) ** 2 <= SMALL_WORK
-        return _one_thread() if small and obs.device.type == "cpu" else contextlib.nullcontext()
+    # ------------------------------------------------------------------ learning
 
     def update(self, batch: dict[str, Tensor], loss_scale: Tensor | None = None) -> dict[str, Tensor]:
         """One SAC step on a batch grouped by task (every tensor leads with T, B).
@@ -390,50 +347,37 @@ class MultiTaskSAC(nn.Module):
         loss was extreme, the policy's entropy estimate −log π and the critics' mean Q on the
         batch, and whether w was reset; none of them waits for the device.
         """
-        with self._threads_for(batch["obs"]):
+        with threads_for(batch["obs"], max(self.cfg.hidden)):
             return self._update(batch, loss_scale)
 
     def _update(self, batch: dict[str, Tensor], loss_scale: Tensor | None) -> dict[str, Tensor]:
-        w = self.composition
-        obs, action, reward = batch["obs"], batch["action"], batch["reward"]
-        next_obs, done = batch["next_obs"], batch["done"]
+        """The update, in the order the work happens: TD errors against the target critics;
+        the losses, the ε test and the optimiser steps (`learn_together` or
+        `learn_critic_then_actor`, per ``extreme_test``); log α's ceiling; Polyak averaging;
+        the extreme-loss counts; the reset of extreme tasks' w.
+
+        What is specific to PaCo: W (every task's w) is used by the actor and both critics,
+        so its gradient comes from the critic loss and from the actor loss, and its
+        optimiser steps once, on their sum, after both backward passes.
+        """
         log_alpha = self._used_log_alpha()
         alpha = log_alpha.exp().detach()
-
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(next_obs, w)
-            tq1, tq2 = self.critic_target(next_obs, next_action, w)
-            target_v = torch.min(tq1, tq2) - alpha[:, None] * next_log_prob
-            target_q = reward + self.cfg.gamma * (1.0 - done) * target_v
-
-        q1, q2 = self.critic(obs, action, w)
-        err1, err2 = q1 - target_q, q2 - target_q
-        if loss_scale is not None:
-            err1, err2 = err1 * loss_scale[:, None].sqrt(), err2 * loss_scale[:, None].sqrt()
-        critic_loss_t = (err1.pow(2) + err2.pow(2)).detach().mean(1)
-        step = self._step_total if self.cfg.extreme_test == "total" else self._step_split
-        extreme, actor_loss_t, entropy_t = step(obs, w, alpha, log_alpha, (err1, err2),
-                                                critic_loss_t)
-
-        with torch.no_grad():
-            if self.cfg.log_alpha_max is not None:  # the official max_log_alpha
-                self.log_alpha.clamp_(max=self.cfg.log_alpha_max)
-            src = [p for p in self.critic.parameters()]
-            dst = [p for p in self.critic_target.parameters()]
-            torch._foreach_lerp_(dst, src, self.cfg.tau)
-            self.extreme_counts += extreme.long()
-            self.extreme_streak.add_(1).mul_(extreme)
-            torch.maximum(self.longest_extreme_streak, self.extreme_streak,
-                           out=self.longest_extreme_streak)
+        td = self.td_errors(batch, alpha, loss_scale)
+        learn = (self.learn_together if self.cfg.extreme_test == "total"
+                 else self.learn_critic_then_actor)
+        extreme, actor_loss, entropy = learn(batch["obs"], alpha, log_alpha, td)
+        self.clamp_log_alpha()
+        self.soft_update()
+        self.count_extremes(extreme)
         reset = (self.reset_extreme_tasks(extreme) if self.resets_extremes
                  else torch.zeros_like(extreme))
         return {
-            "critic_loss": critic_loss_t,
-            "actor_loss": actor_loss_t,
+            "critic_loss": td.loss_per_task,
+            "actor_loss": actor_loss,
             "alpha": alpha,
             "extreme": extreme,
-            "entropy": entropy_t,
-            "q_mean": (0.5 * (q1 + q2)).detach().mean(1),
+            "entropy": entropy,
+            "q_mean": td.q_mean,
             "w_reset": reset,
         }
 
@@ -443,90 +387,84 @@ class MultiTaskSAC(nn.Module):
         floor = self.cfg.log_alpha_min
         return self.log_alpha if floor is None else self.log_alpha.clamp(min=floor)
 
-    def _keep(self, extreme: Tensor) -> Tensor:
-        """The tasks whose losses count: all but the extreme ones, where the variant masks."""
-        return ~extreme if self.masks_extremes else torch.ones_like(extreme)
+    def td_errors(self, batch: dict[str, Tensor], alpha: Tensor,
+                  loss_scale: Tensor | None) -> TDErrors:
+        """Both critics' errors against r + γ (1 - done) (min of the target critics at a'
+        - α log π(a'|s')), a' drawn from the current policy; scaled by √loss_scale."""
+        w = self.composition
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor.sample(batch["next_obs"], w)
+            tq1, tq2 = self.critic_target(batch["next_obs"], next_action, w)
+            target_v = torch.min(tq1, tq2) - alpha[:, None] * next_log_prob
+            target_q = batch["reward"] + self.cfg.gamma * (1.0 - batch["done"]) * target_v
+        q1, q2 = self.critic(batch["obs"], batch["action"], w)
+        err1, err2 = q1 - target_q, q2 - target_q
+        if loss_scale is not None:
+            err1, err2 = err1 * loss_scale[:, None].sqrt(), err2 * loss_scale[:, None].sqrt()
+        return TDErrors((err1, err2), (err1.pow(2) + err2.pow(2)).detach().mean(1),
+                        (0.5 * (q1 + q2)).detach().mean(1))
 
-    def _policy_sample(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _policy_sample(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """A reparameterised action, its log-probability and min(Q1, Q2) of it; the critic
         gets no gradient (the actor's loss needs only dQ/da) and sees W detached."""
+        w = self.composition
         new_action, log_prob = self.actor.sample(obs, w)
         with _frozen(self.critic):
             pq1, pq2 = self.critic(obs, new_action, w.detach())
         return new_action, log_prob, torch.min(pq1, pq2)
 
-    def _step_split(self, obs: Tensor, w: Tensor, alpha: Tensor, log_alpha: Tensor,
-                    errors: tuple[Tensor, Tensor],
-                    critic_loss_t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``extreme_test = split``: the critic loss is tested against ε and stepped first; the
-        actor loss, from the stepped critic, is tested next (|loss| > ε), and masks the
-        actor, α and the actor's share of W. Returns the extreme tasks, the actor loss and
-        the entropy estimate −log π of the policy's sample (the actor is not stepped yet)."""
-        batch_size = obs.shape[1]
-        extreme = self.is_extreme(critic_loss_t)
-        keep = self._keep(extreme)
-        n_keep = keep.sum().clamp(min=1) * batch_size
-        # Masking the per-sample errors (not the task losses) keeps an exploded task's
-        # inf/NaN out of the backward pass: its gradient is exactly zero.
-        k = keep[:, None]
-        critic_loss = sum(torch.where(k, err, 0).pow(2).sum() for err in errors) / n_keep
-
-        if self.composition_opt is not None:
-            self.composition_opt.zero_grad(set_to_none=True)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
-        _, log_prob, q = self._policy_sample(obs, w)
-        actor_terms = alpha[:, None] * log_prob - q
-        actor_loss_t = actor_terms.detach().mean(1)
-        critic_extreme, extreme = extreme, extreme | self.is_extreme(actor_loss_t.abs())
-        keep_actor = self._keep(extreme)[:, None]
-        n_keep_actor = keep_actor.sum().clamp(min=1) * batch_size
-        actor_loss = torch.where(keep_actor, actor_terms, 0).sum() / n_keep_actor
-        entropy_gap = torch.where(keep_actor, log_prob.detach() + self.target_entropy, 0)
-        alpha_loss = -(log_alpha[:, None] * entropy_gap).sum() / n_keep_actor
-
-        if self.actor_opt is not None:  # None when paco extend freezes the whole actor
-            self.actor_opt.zero_grad(set_to_none=True)
-        self.alpha_opt.zero_grad(set_to_none=True)
-        (actor_loss + alpha_loss).backward()
-        self._step_sitting_out([self.actor_opt, self.alpha_opt, self.composition_opt],
-                               critic_extreme, extreme)
-        return extreme, actor_loss_t, -log_prob.detach().mean(1)
-
-    def _step_total(self, obs: Tensor, w: Tensor, alpha: Tensor, log_alpha: Tensor,
-                    errors: tuple[Tensor, Tensor],
-                    critic_loss_t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def learn_together(self, obs: Tensor, alpha: Tensor, log_alpha: Tensor,
+                       td: TDErrors) -> tuple[Tensor, Tensor, Tensor]:
         """``extreme_test = total``, as the official code: every loss from the same networks,
         each task's critic, actor and α losses tested together against ε, every term of an
         extreme task masked, one backward pass. The actor loss has ALF's form: its gradient
         is that of -Q, its value 0.5 |dQ/da|² (+ α log π), which is what the test adds up.
-        Returns the extreme tasks, the actor loss and the entropy as `_step_split` reports
-        them."""
-        batch_size = obs.shape[1]
-        new_action, log_prob, q = self._policy_sample(obs, w)
+        Returns the extreme tasks, the actor loss E[α log π - Q] and the entropy −log π."""
+        new_action, log_prob, q = self._policy_sample(obs)
         (dq_da,) = torch.autograd.grad(q.sum(), new_action)
         to_target = (dq_da + new_action).detach() - new_action
         entropy_gap = log_prob.detach() + self.target_entropy
         actor_t = (0.5 * to_target.pow(2).sum(-1) + alpha[:, None] * log_prob).detach().mean(1)
         alpha_t = -(log_alpha.detach()[:, None] * entropy_gap).mean(1)
-        extreme = self.is_extreme(CRITIC_SHARE * critic_loss_t + actor_t + alpha_t)
-        k = self._keep(extreme)[:, None]
-        n_keep = k.sum().clamp(min=1) * batch_size
-        # Each term is masked before its square or product, as in `_step_split`.
-        loss = (sum(torch.where(k, err, 0).pow(2).sum() for err in errors)
-                + 0.5 * torch.where(k[..., None], to_target, 0).pow(2).sum()
-                + (alpha[:, None] * torch.where(k, log_prob, 0)).sum()
-                - (log_alpha[:, None] * torch.where(k, entropy_gap, 0)).sum()) / n_keep
+        extreme = self.is_extreme(CRITIC_SHARE * td.loss_per_task + actor_t + alpha_t)
+        kept = self.keep(extreme, obs.shape[1])
+        loss = (sum(kept.only(err).pow(2).sum() for err in td.errors)
+                + 0.5 * kept.only(to_target).pow(2).sum()
+                + (alpha[:, None] * kept.only(log_prob)).sum()
+                - (log_alpha[:, None] * kept.only(entropy_gap)).sum()) / kept.samples
 
         optimizers = list(self.optimizers().values())
-        for opt in optimizers:
-            opt.zero_grad(set_to_none=True)
+        _zero_grad(optimizers)
         loss.backward()
         self._step_sitting_out(optimizers, extreme, extreme)
         return (extreme, (alpha[:, None] * log_prob - q).detach().mean(1),
                 -log_prob.detach().mean(1))
+
+    def learn_critic_then_actor(self, obs: Tensor, alpha: Tensor, log_alpha: Tensor,
+                                td: TDErrors) -> tuple[Tensor, Tensor, Tensor]:
+        """``extreme_test = split``: the critic loss is tested against ε and stepped first; the
+        actor loss, from the stepped critic, is tested next (|loss| > ε), and masks the
+        actor, α and the actor's share of W. Returns what `learn_together` returns."""
+        extreme = self.is_extreme(td.loss_per_task)
+        kept = self.keep(extreme, obs.shape[1])
+        critic_loss = sum(kept.only(err).pow(2).sum() for err in td.errors) / kept.samples
+        _zero_grad([self.composition_opt, self.critic_opt])
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        _, log_prob, q = self._policy_sample(obs)
+        actor_terms = alpha[:, None] * log_prob - q
+        actor_loss_t = actor_terms.detach().mean(1)
+        critic_extreme, extreme = extreme, extreme | self.is_extreme(actor_loss_t.abs())
+        kept = self.keep(extreme, obs.shape[1])
+        actor_loss = kept.only(actor_terms).sum() / kept.samples
+        entropy_gap = kept.only(log_prob.detach() + self.target_entropy)
+        alpha_loss = -(log_alpha[:, None] * entropy_gap).sum() / kept.samples
+        _zero_grad([self.actor_opt, self.alpha_opt])  # no actor_opt where extend freezes it
+        (actor_loss + alpha_loss).backward()
+        self._step_sitting_out([self.actor_opt, self.alpha_opt, self.composition_opt],
+                               critic_extreme, extreme)
+        return extreme, actor_loss_t, -log_prob.detach().mean(1)
 
     def _step_sitting_out(self, optimizers: list[torch.optim.Optimizer | None],
                           w_rows: Tensor, alpha_rows: Tensor) -> None:
@@ -545,6 +483,26 @@ class MultiTaskSAC(nn.Module):
         with torch.no_grad():
             for (p, rows), old in zip(own, before, strict=True):
                 p.copy_(torch.where(rows.view(-1, *[1] * (p.dim() - 1)), old, p))
+
+    @torch.no_grad()
+    def clamp_log_alpha(self) -> None:
+        """Clamp log α to its ceiling in place, as the official ``max_log_alpha`` does."""
+        if self.cfg.log_alpha_max is not None:
+            self.log_alpha.clamp_(max=self.cfg.log_alpha_max)
+
+    @torch.no_grad()
+    def soft_update(self) -> None:
+        """Polyak-average the critics into the target critics: θ' ← θ' + τ (θ - θ')."""
+        torch._foreach_lerp_(list(self.critic_target.parameters()),
+                             list(self.critic.parameters()), self.cfg.tau)
+
+    @torch.no_grad()
+    def count_extremes(self, extreme: Tensor) -> None:
+        """Add this update's extreme tasks to their counts and consecutive streaks."""
+        self.extreme_counts += extreme.long()
+        self.extreme_streak.add_(1).mul_(extreme)
+        torch.maximum(self.longest_extreme_streak, self.extreme_streak,
+                      out=self.longest_extreme_streak)
 
     @torch.no_grad()
     def reset_extreme_tasks(self, extreme: Tensor) -> Tensor:
@@ -572,98 +530,7 @@ class MultiTaskSAC(nn.Module):
         return reset[:, 0]
 
 
-class NumpyActor:
-    """The actor's forward for one sample per task in NumPy, on zero-copy views of the agent.
-
-    The trainer acts on T samples per env step. In torch that forward is mostly per-op
-    dispatch, and the dispatch also evicts MuJoCo's working set from the core's caches: on
-    the quick preset a torch act took 0.14 ms and made the env step after it 0.3 ms slower;
-    this takes 0.04 ms and the step barely slows (``paco bench --case collect``). It computes what
-    `CompositionalMLP` (one-sample path) or `OneHotMLP` and `Actor` compute. The views share
-    memory with the parameters, so in-place optimiser steps show at once; they are rebuilt
-    when a parameter tensor is replaced (as growing Φ does) or moved.
-    """
-
-    def __init__(self, agent: MultiTaskSAC) -> None:
-        self.agent = agent
-        self._key: list[tuple[int, torch.Size]] = []
-        self._views: list[np.ndarray] = []
-
-    def views(self) -> list[np.ndarray]:
-        """W (or the one-hot table), then the actor network's parameters in module order."""
-        tensors = [self.agent.composition]
-        for layer in linear_layers(self.agent.actor.net):
-            tensors += (layer.weight, layer.bias)
-        key = [(t.data_ptr(), t.shape) for t in tensors]
-        if key != self._key:
-            self._views = [t.detach().numpy() for t in tensors]
-            self._key = key
-        return self._views
-
-    def mean_and_log_std(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The Gaussian's mean and log-std ``(T, A)`` for float32 observations ``(T, obs)``."""
-        w, *params = self.views()
-        layers = list(zip(params[0::2], params[1::2], strict=True))
-        compositional = isinstance(self.agent.actor.net, CompositionalMLP)
-        x = obs if compositional else np.concatenate([obs, w], axis=1)
-        for i, (weight, bias) in enumerate(layers):
-            if compositional:  # x V_k + b_k for every group k, mixed with the task's w
-                x = np.einsum("tk,kto->to", w, np.matmul(x, weight) + bias[:, None])
-            else:  # nn.Linear stores (out, in)
-                x = x @ weight.T + bias
-            if i < len(layers) - 1:
-                np.maximum(x, 0, out=x)
-        actor = self.agent.actor
-        a = actor.action_dim
-        return x[:, :a], actor_log_std(x[:, a:], actor.std_transform, np.tanh)
-
-    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """tanh(mean + std · ε), ε ~ N(0, 1) from ``rng``: `Actor.sample`'s action."""
-        mean, log_std = self.mean_and_log_std(obs)
-        noise = rng.standard_normal(mean.shape, dtype=np.float32)
-        return np.tanh(mean + np.exp(log_std) * noise)
-
-
-class GraphedUpdate:
-    """Opt-in: ``agent.update`` replayed from a captured CUDA graph, on static batch tensors.
-
-    One replay launches the whole update (critics, actor, α, W, target, resets) at once,
-    which is what a small-batch update on a GPU needs; the update has no host sync, so it
-    can be captured. ``__call__(batch)`` copies the batch into the static tensors and
-    replays; the returned statistics are static tensors too, overwritten by the next call.
-    The Adam optimisers are made ``capturable`` (step counts on the GPU), and capturing runs
-    ``warmup`` real updates on the example batch first. No ``loss_scale``. With
-    ``capture=False`` (any device) the same copy-in path calls the eager update, which is how
-    the wrapper is tested without a GPU.
-    """
-
-    def __init__(self, agent: MultiTaskSAC, example: dict[str, Tensor], capture: bool = True,
-                 warmup: int = 3) -> None:
-        self.agent = agent
-        self.static = {k: v.clone() for k, v in example.items()}
-        self.graph: torch.cuda.CUDAGraph | None = None
-        if not capture:
-            return
-        for opt in agent.optimizers().values():
-            for group in opt.param_groups:
-                group["capturable"] = True
-            for state in opt.state.values():
-                if "step" in state:
-                    state["step"] = state["step"].to(example["obs"].device, torch.float32)
-        stream = torch.cuda.Stream()
-        stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):
-            for _ in range(warmup):
-                agent.update(self.static)
-        torch.cuda.current_stream().wait_stream(stream)
-        self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph):
-            self.out = agent.update(self.static)
-
-    def __call__(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        for k, v in batch.items():
-            self.static[k].copy_(v)
-        if self.graph is None:
-            return self.agent.update(self.static)
-        self.graph.replay()
-        return self.out
+def _zero_grad(optimizers: list[torch.optim.Optimizer | None]) -> None:
+    for opt in optimizers:
+        if opt is not None:
+            opt.zero_grad(set_to_none=True)

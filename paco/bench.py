@@ -289,9 +289,10 @@ def _bench_layer(args: argparse.Namespace, device: torch.device) -> dict[str, An
 def make_agent(cfg: TrainConfig, variant: str, device: torch.device) -> MultiTaskSAC:
     """A fresh agent of the config's widths, of the given variant, on the device."""
     from paco.agent import MultiTaskSAC
+    from paco.config import VARIANTS
     from paco.envs import ACTION_DIM, OBS_DIM
 
-    agent_cfg = replace(cfg.agent, variant=variant)
+    agent_cfg = replace(cfg.agent, **VARIANTS[variant])
     return MultiTaskSAC(agent_cfg, _num_tasks(cfg), OBS_DIM, ACTION_DIM).to(device)
 
 
@@ -336,7 +337,7 @@ def _bench_update(args: argparse.Namespace, device: torch.device) -> dict[str, A
             compile_networks(agent)
         update: Callable[[dict[str, Tensor]], object] = agent.update
         if args.cuda_graph:
-            from paco.agent import GraphedUpdate
+            from paco.fastpath import GraphedUpdate
 
             update = GraphedUpdate(agent, batches[0])
         sides[variant] = _cycling(update, batches)
@@ -380,8 +381,8 @@ def _bench_collect(args: argparse.Namespace, device: torch.device) -> dict[str, 
     import numpy as np
     import torch
 
-    from paco.agent import one_blas_thread
     from paco.envs import make_vector_env, task_list
+    from paco.fastpath import one_blas_thread
 
     cfg = _config(args.size, args.vector_strategy)
     torch.manual_seed(0)
@@ -522,7 +523,7 @@ DEAD_UNIT_SHARE = 0.15
 @contextlib.contextmanager
 def subnormals_kept() -> Iterator[None]:
     """This thread's arithmetic keeps subnormal floats inside the block (paco flushes them
-    everywhere else, see `paco.agent.flush_subnormals`)."""
+    everywhere else, see `paco.fastpath.flush_subnormals`)."""
     import torch
 
     torch.set_flush_denormal(False)

@@ -273,8 +273,10 @@ def _run_name(preset: str, cfg) -> str:
     what = cfg.env.benchmark if not cfg.env.tasks else f"{len(cfg.env.tasks)}tasks"
     if len(cfg.env.tasks) == 1:
         what = cfg.env.tasks[0]
+    from paco.config import variant_name
+
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return f"{preset}-{cfg.agent.variant}-{what}-{cfg.env.goals}-s{cfg.seed}-{stamp}"
+    return f"{preset}-{variant_name(cfg.agent)}-{what}-{cfg.env.goals}-s{cfg.seed}-{stamp}"
 
 
 def run_eval(args: argparse.Namespace) -> int:

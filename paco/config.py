@@ -23,7 +23,16 @@ from typing import Any
 from paco.counts import count
 from paco.errors import PacoError
 
-VARIANTS = ("paco", "maskout", "vanilla", "mtsac")
+NETWORK_NAMES = ("compositional", "onehot")
+EXTREME_LOSSES = ("mask_reset", "mask", "off")
+VARIANTS: dict[str, dict[str, str]] = {
+    "paco": {"network": "compositional", "extreme_loss": "mask_reset"},
+    "maskout": {"network": "compositional", "extreme_loss": "mask"},
+    "vanilla": {"network": "compositional", "extreme_loss": "off"},
+    "mtsac": {"network": "onehot", "extreme_loss": "off"},
+}
+"""The paper's methods as `AgentConfig` settings: ``--variant NAME`` (and the ``agent.variant``
+key of runs made before ``agent.network`` and ``agent.extreme_loss`` existed) stands for them."""
 STD_TRANSFORMS = ("clipped_exp", "tanh")
 INITS = ("official", "torch")
 COMPOSITION_INITS = ("normal", "row_sum_one")
@@ -59,8 +68,12 @@ class EnvConfig:
 class AgentConfig:
     """The multi-task SAC agent and its compositional networks (Tables 7 and 8)."""
 
-    variant: str = "paco"
-    """``paco`` (mask and reset), ``maskout`` (mask only), ``vanilla`` (neither), ``mtsac``."""
+    network: str = "compositional"
+    """``compositional``: every layer is θ_τ = Φ w_τ with a learned W (PaCo); ``onehot``: one
+    plain MLP with the task's one-hot code in its input (Multi-Task SAC), K unused."""
+    extreme_loss: str = "mask_reset"
+    """What happens to a task whose loss is extreme (A.2.4): ``mask_reset`` masks it out of the
+    update and resets its w from the healthy tasks'; ``mask`` only masks; ``off`` neither."""
     num_groups: int = 5
     """K, the number of parameter groups in Φ."""
     hidden: tuple[int, ...] = (400, 400, 400)
@@ -243,6 +256,25 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
         raise PacoError(f"bad value for {key}: {value!r} is not of type {_type_name(tp)}") from None
 
 
+def variant_name(agent: AgentConfig) -> str:
+    """The `VARIANTS` shorthand of an agent's network and extreme-loss settings, e.g.
+    ``paco``; a pair with no shorthand is named ``NETWORK+EXTREME_LOSS``."""
+    pair = {"network": agent.network, "extreme_loss": agent.extreme_loss}
+    return next((name for name, keys in VARIANTS.items() if keys == pair),
+                f"{agent.network}+{agent.extreme_loss}")
+
+
+def _expand_variant(flat: dict[str, Any]) -> dict[str, Any]:
+    """Dotted overrides with an ``agent.variant`` replaced by the two keys it stands for."""
+    if "agent.variant" not in flat:
+        return flat
+    flat = dict(flat)
+    name = str(flat.pop("agent.variant")).strip()
+    if name not in VARIANTS:
+        raise PacoError(f"unknown variant {name!r}; choose one of: {', '.join(VARIANTS)}")
+    return {f"agent.{key}": value for key, value in VARIANTS[name].items()} | flat
+
+
 def _legacy(config: TrainConfig) -> TrainConfig:
     """``config`` with every `LEGACY` setting."""
     return _apply(config, LEGACY)
@@ -313,12 +345,13 @@ def from_dict(data: dict[str, Any]) -> TrainConfig:
     A key that ``data`` lacks takes its `LEGACY` value if it has one (a run's config.json or
     checkpoint from before that key then loads as the run was made), else its default.
     """
-    return _apply(TrainConfig(), LEGACY | flatten(data))
+    return _apply(TrainConfig(), LEGACY | _expand_variant(flatten(data)))
 
 
 def apply_overrides(config: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
-    """Replace fields by dotted name, e.g. ``{"agent.num_groups": "3"}``; strings are parsed."""
-    return _apply(config, overrides)
+    """Replace fields by dotted name, e.g. ``{"agent.num_groups": "3"}``; strings are parsed.
+    ``agent.variant`` stands for the keys `VARIANTS` gives it."""
+    return _apply(config, _expand_variant(overrides))
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -378,7 +411,9 @@ def validate(config: TrainConfig) -> TrainConfig:
     """Reject values that cannot work, with one line naming the field."""
     a, e = config.agent, config.env
     checks = [
-        (a.variant in VARIANTS, f"agent.variant must be one of {', '.join(VARIANTS)}"),
+        (a.network in NETWORK_NAMES, f"agent.network must be {' or '.join(NETWORK_NAMES)}"),
+        (a.extreme_loss in EXTREME_LOSSES,
+         f"agent.extreme_loss must be one of {', '.join(EXTREME_LOSSES)}"),
         (e.goals in ("random", "fixed"), "env.goals must be random or fixed"),
         (e.benchmark in ("mt10", "mt50"), "env.benchmark must be mt10 or mt50"),
         (e.reward_version in ("v1", "v2"), "env.reward_version must be v1 or v2"),

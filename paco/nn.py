@@ -1,4 +1,4 @@
-"""Compositional layers: task parameters θ_τ = Φ w_τ, one Linear layer at a time (eq. 5).
+"""Task-conditioned networks: compositional layers θ_τ = Φ w_τ (eq. 5), and the one-hot MLP.
 
 A `CompositionalLinear` holds K weight groups V (K, in, out) and K bias groups b (K, out).
 For a task with compositional vector w (K,), it acts as the Linear layer with weight
@@ -7,15 +7,24 @@ For a task with compositional vector w (K,), it acts as the Linear layer with we
 K-fold, so the layer costs about what a plain Linear layer costs. One sample per task
 (acting) is the exception: composing would cost more than the sample, so it goes through the
 K groups and their outputs are mixed.
+
+Every network here is a `TaskConditionedNetwork`, ``forward(x, w)``; `NETWORKS` names them
+for ``agent.network``, and a new one plugs in there.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor, nn
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+"""The range into which the ``tanh`` std transform squashes the log-std."""
+CLIPPED_LOG_STD_MIN, CLIPPED_LOG_STD_MAX = -10.0, 2.0
+"""The official ``clipped_exp(clip_value_min=-10, clip_value_max=2)`` bounds of the log-std."""
 
 GroupInit = Callable[[Tensor, Tensor], None]
 """Fills one parameter group in place: its weight ``(in, out)`` and its bias ``(out,)``."""
@@ -154,3 +163,35 @@ class OneHotMLP(nn.Module):
     def forward(self, x: Tensor, w: Tensor) -> Tensor:
         code = w.unsqueeze(-2).expand(*x.shape[:-1], w.shape[-1])
         return self.net(torch.cat([x, code], dim=-1))
+
+
+class TaskConditionedNetwork(Protocol):
+    """What the actor and the critics need of a network: ``forward(x, w)`` maps inputs
+    ``(*lead, B, in)`` and task vectors ``(*lead, W)`` to ``(*lead, B, out)``; W's width is
+    K for a compositional network, T for the one-hot one."""
+
+    def __call__(self, x: Tensor, w: Tensor) -> Tensor: ...
+
+
+NETWORKS: dict[str, Callable[[int, list[int], int, int], Any]] = {
+    "compositional": CompositionalMLP,
+    "onehot": OneHotMLP,
+}
+"""``agent.network`` -> its class, built as ``cls(in, hidden, out, width of w)``. The width
+is K for ``compositional`` (W is learned) and T for ``onehot`` (W is the fixed identity)."""
+
+
+def linear_layers(net: nn.Module) -> list[nn.Module]:
+    """The Linear (or compositional) layers of a `CompositionalMLP` or `OneHotMLP`, in order."""
+    if isinstance(net, CompositionalMLP):
+        return list(net.layers)
+    return [m for m in net.net if isinstance(m, nn.Linear)]
+
+
+def actor_log_std(raw: Any, transform: str, tanh: Callable[[Any], Any]) -> Any:
+    """The actor's log-std from its raw output, for the torch path (``torch.tanh``) and the
+    NumPy one (``np.tanh``) alike: ``clipped_exp`` clamps it to [-10, 2], so that the std is
+    the official exp(clamp(raw, -10, 2)); ``tanh`` maps it smoothly into [-5, 2]."""
+    if transform == "clipped_exp":
+        return raw.clip(CLIPPED_LOG_STD_MIN, CLIPPED_LOG_STD_MAX)
+    return LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (tanh(raw) + 1)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from paco.agent import MASKED_STREAK_WARNING, MultiTaskSAC, one_blas_thread
+from paco.agent import MASKED_STREAK_WARNING, MultiTaskSAC
 from paco.buffer import TaskReplayBuffer
 from paco.checkpoint import (
     CONFIG_FILE,
@@ -58,6 +58,7 @@ from paco.envs import (
 )
 from paco.errors import PacoError
 from paco.evaluate import Rollouts, evaluate_rollouts
+from paco.fastpath import one_blas_thread
 from paco.figures import composition_image
 from paco.logger import RunLogger, check_wandb, new_wandb_id, run_logger
 from paco.policy import agent_from_checkpoint
@@ -483,7 +484,7 @@ def train(
             best = save_best(run_dir, payload, score)
 
     curves = _Curves(logger, tasks, device,
-                     draws_w=config.agent.variant != "mtsac")  # mtsac's W is the fixed identity
+                     draws_w=config.agent.network != "onehot")  # onehot W is the fixed identity
     clock = PhaseClock(sync=timings is not None and device.type == "cuda")
     interval, log_interval = _IntervalClock(clock, env_steps), _IntervalClock(clock, env_steps)
     with _StopFlag() as stop, one_blas_thread(), logger:
@@ -537,7 +538,7 @@ def train(
                 row = stats.row(env_steps, updates, tasks, success, agent,
                                 (env_steps - timer_steps) / max(elapsed, 1e-9))
                 metrics.append(row | interval.row(env_steps))
-                _log_extremes(run_dir, row, tasks, config.agent.variant)
+                _log_extremes(run_dir, row, tasks, config.agent.extreme_loss)
                 curves.evaluation(env_steps, rollouts, agent)  # flushed before the checkpoint
                 checkpoint(row["mean_success"])  # as metrics.csv has it, rounded
                 result.success = success
@@ -676,16 +677,16 @@ class _Curves:
         self.logger.flush()
 
 
-def _log_extremes(run_dir: Path, row: dict[str, Any], tasks: list[str], variant: str) -> None:
+def _log_extremes(run_dir: Path, row: dict[str, Any], tasks: list[str], extreme_loss: str) -> None:
     """Say which tasks' losses passed ε since the last evaluation, and which were masked on
     `MASKED_STREAK_WARNING` or more updates in a row, on stderr and in events.log."""
-    action = {"paco": "masked, w reset", "maskout": "masked"}.get(variant, "not masked")
+    action = {"mask_reset": "masked, w reset", "mask": "masked"}.get(extreme_loss, "not masked")
     lines = [
         f"env step {row['env_steps']}: {task} loss exceeded the extreme-loss threshold in "
         f"{row[f'extreme_{task}']} updates since the last evaluation ({action})"
         for task in tasks if row[f"extreme_{task}"]
     ]
-    if variant in ("paco", "maskout"):
+    if extreme_loss != "off":
         lines += [
             f"env step {row['env_steps']}: warning: {task} was masked on "
             f"{row[f'masked_streak_{task}']} consecutive updates: it is not learning"

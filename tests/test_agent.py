@@ -8,14 +8,14 @@ import torch
 
 from paco.agent import MultiTaskSAC
 from paco.buffer import TaskReplayBuffer
-from paco.config import AgentConfig
+from paco.config import VARIANTS, AgentConfig
 
 T, K, B = 3, 4, 16
 
 
 def make_agent(variant: str = "paco", seed: int = 0, **settings) -> MultiTaskSAC:
     torch.manual_seed(seed)
-    cfg = AgentConfig(variant=variant, num_groups=K, hidden=(16, 16), batch_size=T * B,
+    cfg = AgentConfig(**VARIANTS[variant], num_groups=K, hidden=(16, 16), batch_size=T * B,
                       **settings)
     return MultiTaskSAC(cfg, T, obs_dim=39, action_dim=4)
 

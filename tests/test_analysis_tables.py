@@ -19,7 +19,7 @@ from sklearn.decomposition import PCA
 from test_analysis import analyze, check_file, one_line_error
 
 from analysis.loader import DATA_DIR
-from paco.config import AgentConfig, EnvConfig, TrainConfig, to_dict
+from paco.config import VARIANTS, AgentConfig, EnvConfig, TrainConfig, to_dict
 from paco.envs import BENCHMARKS
 
 SHARED_PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper"
@@ -28,7 +28,7 @@ SHARED_PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper"
 def write_run(folder: Path, variant: str, seed: int, success: dict[int, float],
               tasks: tuple[str, ...] = (), goals: str = "random") -> Path:
     """A run folder as ``paco train`` leaves it, with ``mean_success`` at the given env steps."""
-    cfg = TrainConfig(env=EnvConfig(tasks=tasks, goals=goals), agent=AgentConfig(variant=variant),
+    cfg = TrainConfig(env=EnvConfig(tasks=tasks, goals=goals), agent=AgentConfig(**VARIANTS[variant]),
                       seed=seed)
     folder.mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps(

@@ -8,11 +8,12 @@ import pytest
 import torch
 
 from paco import agent as agent_module
-from paco.agent import GraphedUpdate, MultiTaskSAC
+from paco.agent import MultiTaskSAC
 from paco.bench import per_sample_forward, plain_mlp, random_batch
 from paco.buffer import TaskReplayBuffer
 from paco.cli import main
-from paco.config import AgentConfig
+from paco.config import VARIANTS, AgentConfig
+from paco.fastpath import GraphedUpdate
 from paco.nn import CompositionalLinear, CompositionalMLP
 
 T, K = 3, 4
@@ -86,7 +87,7 @@ def test_plain_mlp_has_the_same_widths():
 
 def make_agent(variant: str, seed: int = 0) -> MultiTaskSAC:
     torch.manual_seed(seed)
-    cfg = AgentConfig(variant=variant, num_groups=K, hidden=(16, 16), batch_size=T * 8)
+    cfg = AgentConfig(**VARIANTS[variant], num_groups=K, hidden=(16, 16), batch_size=T * 8)
     return MultiTaskSAC(cfg, T, obs_dim=39, action_dim=4)
 
 

@@ -208,7 +208,8 @@ def test_resuming_a_finished_run_reports_its_final_evaluation(capsys, tmp_path, 
 
 @pytest.mark.parametrize(("extra", "needles"), [
     (["--seed", "5", "--variant", "mtsac"], ["keeps its config", "seed (the run has 0)",
-                                             "agent.variant (the run has 'paco')"]),
+                                             "agent.network (the run has 'compositional')",
+                                             "agent.extreme_loss (the run has 'mask_reset')"]),
     (["--set", "total_steps=800"], ["total_steps (the run has 400)"]),
     (["--preset", "quick"], ["keeps its config", "env.tasks"]),
     (["--run-dir", "elsewhere"], ["drop --run-dir"]),

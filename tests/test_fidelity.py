@@ -20,16 +20,7 @@ import paco
 import paco.config as config_module
 from continual.sac import task_view
 from continual.stage import assemble
-from paco.agent import (
-    CLIPPED_LOG_STD_MAX,
-    CLIPPED_LOG_STD_MIN,
-    CRITIC_OUTPUT_BOUND,
-    PROJECTION_GAIN,
-    TRUNCATED_NORMAL_STD,
-    MultiTaskSAC,
-    linear_layers,
-    one_blas_thread,
-)
+from paco.agent import CRITIC_OUTPUT_BOUND, PROJECTION_GAIN, TRUNCATED_NORMAL_STD, MultiTaskSAC
 from paco.bench import random_batch
 from paco.checkpoint import read_checkpoint, run_checkpoints
 from paco.cli import main as cli_main
@@ -49,6 +40,8 @@ from paco.config import (
 )
 from paco.envs import ACTION_DIM, OBS_DIM
 from paco.errors import PacoError
+from paco.fastpath import one_blas_thread
+from paco.nn import CLIPPED_LOG_STD_MAX, CLIPPED_LOG_STD_MIN, linear_layers
 from paco.policy import agent_from_checkpoint
 from paco.train import read_run_config, train
 
@@ -340,7 +333,7 @@ def total_only_batch() -> tuple[dict[str, torch.Tensor], float]:
 
 def test_total_test_masks_a_task_whose_sum_passes_when_no_part_does():
     batch, eps = total_only_batch()
-    settings = dict(variant="maskout", init_alpha=math.e, target_entropy=-1e5,
+    settings = dict(extreme_loss="mask", init_alpha=math.e, target_entropy=-1e5,
                     extreme_loss_threshold=eps, log_alpha_max=None)
     split = agent_with(extreme_test="split", **settings)
     total = agent_with(extreme_test="total", **settings)

@@ -168,7 +168,7 @@ def test_injected_explosion_is_masked_and_reset_under_paco(tmp_path):
 def test_a_task_masked_on_every_update_is_reported(tmp_path, monkeypatch, capfd):
     monkeypatch.setattr("paco.train.MASKED_STREAK_WARNING", 100)  # 1000 in a real run
     cfg = replace(preset("smoke"), total_steps=600)
-    cfg = replace(cfg, agent=replace(cfg.agent, variant="maskout"))  # masked, never reset
+    cfg = replace(cfg, agent=replace(cfg.agent, extreme_loss="mask"))  # masked, never reset
     run = tmp_path / "maskout"
     train(cfg, run, progress=False, fault=FaultInjection("push-v3", at_step=300, scale=1e30))
     rows = metrics(run)
@@ -183,7 +183,7 @@ def test_a_task_masked_on_every_update_is_reported(tmp_path, monkeypatch, capfd)
 
 def test_injected_explosion_stops_vanilla_with_a_clear_message(tmp_path):
     cfg = replace(preset("smoke"), total_steps=600)
-    cfg = replace(cfg, agent=replace(cfg.agent, variant="vanilla"))
+    cfg = replace(cfg, agent=replace(cfg.agent, extreme_loss="off"))
     run = tmp_path / "vanilla"
     with pytest.raises(PacoError, match="diverged.*last good checkpoint"):
         train(cfg, run, progress=False, fault=FaultInjection("push-v3", 300, 1e30))
@@ -197,7 +197,7 @@ def test_injected_explosion_stops_vanilla_with_a_clear_message(tmp_path):
 ])
 def test_nan_never_reaches_the_simulator(tmp_path, capfd, at_step, message):
     cfg = replace(preset("smoke"), total_steps=600)
-    cfg = replace(cfg, agent=replace(cfg.agent, variant="vanilla"))
+    cfg = replace(cfg, agent=replace(cfg.agent, extreme_loss="off"))
     with pytest.raises(PacoError, match=rf"diverged at \d+ env steps: .*{message}.*"
                                         r"last good checkpoint is .*step_000000000200"):
         train(cfg, tmp_path / "run", progress=False,

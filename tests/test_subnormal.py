@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from paco.agent import MultiTaskSAC, flush_subnormals
+from paco.agent import MultiTaskSAC
 from paco.bench import age_like_training, random_batch, subnormal_count, subnormals_kept
 from paco.cli import main
 from paco.config import preset
+from paco.fastpath import flush_subnormals
 
 SUBNORMAL_BITS = 1 << 20
 """The bits of a float32 of about 1.5e-39, below the smallest normal float (1.2e-38)."""

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from paco.cli import train_config_from_args
+from paco.config import VARIANTS, variant_name
 from paco.errors import PacoError
 from paco.sweep import _train_parser
 from paco.sweep.driver import new_sweep
@@ -62,7 +63,7 @@ def test_recipe_trials_are_paco_train_runs(tmp_path):
     assert s.meta["eval_points"] == [100_000] and s.meta["view"] == "--tables"
     cfg = train_config_from_args(_train_parser().parse_args(s.trials[1].args))
     assert (cfg.env.benchmark, cfg.env.tasks, cfg.env.goals) == ("mt50", (), "random")
-    assert (cfg.agent.variant, cfg.seed, cfg.agent.num_groups) == ("paco", 1, 20)
+    assert (variant_name(cfg.agent), cfg.seed, cfg.agent.num_groups) == ("paco", 1, 20)
     assert (cfg.total_steps, cfg.eval_every, cfg.agent.hidden) == (100_000, 1000, (32, 32))
 
 
@@ -129,8 +130,8 @@ def test_local_ray_sweep_of_two_smoke_trials_one_killed_mid_run(tmp_path):
         assert (trial["name"], trial["run_dir"], trial["state"]) == (name, name, "done")
         assert trial["env_steps"] == trial["total_steps"] == 200
         run = out / name
-        assert json.loads((run / "config.json").read_text())["config"]["agent"]["variant"] == \
-            trial["variant"]
+        agent = json.loads((run / "config.json").read_text())["config"]["agent"]
+        assert {k: agent[k] for k in ("network", "extreme_loss")} == VARIANTS[trial["variant"]]
         assert last_row(run).startswith("200,")
         assert list((run / "checkpoints").glob("step_*.ckpt"))
     assert [t["returncodes"] for t in idx["trials"]] == [[-9, 0], [0]]

@@ -15,7 +15,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import paco
 from paco.checkpoint import read_checkpoint, run_checkpoints
-from paco.config import preset
+from paco.config import VARIANTS, preset
 from paco.train import train
 
 
@@ -31,7 +31,8 @@ def test_smoke_run_writes_a_complete_run_folder(smoke_run):
     assert set(saved["versions"]) >= {"paco", "torch", "metaworld", "mujoco"}
     assert saved["metaworld"]["reward_function_version"] == "v2"
     assert saved["metaworld"]["max_episode_steps"] == 50
-    assert saved["config"]["agent"]["variant"] == "paco"
+    agent = saved["config"]["agent"]
+    assert (agent["network"], agent["extreme_loss"]) == ("compositional", "mask_reset")
     rows = read_metrics(run)
     assert [int(r["env_steps"]) for r in rows] == [200, 400]
     for col in ("mean_success", "success_reach-v3", "success_push-v3", "critic_loss",
@@ -125,7 +126,7 @@ def test_every_variant_trains(tmp_path, variant):
     from dataclasses import replace
 
     cfg = preset("smoke")
-    cfg = replace(cfg, total_steps=200, agent=replace(cfg.agent, variant=variant))
+    cfg = replace(cfg, total_steps=200, agent=replace(cfg.agent, **VARIANTS[variant]))
     result = train(cfg, tmp_path / variant, progress=False)
     assert result.env_steps == 200
     policy = paco.load(tmp_path / variant)

@@ -16,7 +16,7 @@ from typing import IO, Any, Protocol
 from tqdm import tqdm
 
 from paco.checkpoint import atomic_write_json
-from paco.config import TrainConfig
+from paco.config import TrainConfig, variant_name
 from paco.errors import PacoError
 from paco.sweep.grid import Trial, grid, parse_seeds, parse_variants, plan
 from paco.sweep.runner import Job, last_metrics
@@ -99,7 +99,7 @@ def new_sweep(out: Path, given: list[str], recipe: str | None, scale: float | No
     base = [x for s in (p.settings if p else ()) for x in ("--set", s)] + given
     cfg, _ = _resolve(train_parser, base)
     variants = (parse_variants(variants_text) if variants_text
-                else list(p.variants) if p else [cfg.agent.variant])
+                else list(p.variants) if p else [variant_name(cfg.agent)])
     seeds = parse_seeds(seeds_text) if seeds_text else list(p.seeds) if p else [cfg.seed]
     trials = []
     for variant, seed in grid(variants, seeds):
@@ -141,7 +141,7 @@ def _trial_name(cfg: TrainConfig, tasks: list[str]) -> str:
     if len(tasks) == 1:
         what = short_name(tasks[0])
     goals = "rand" if cfg.env.goals == "random" else "fixed"
-    return f"{cfg.agent.variant}-{what}-{goals}-s{cfg.seed}"
+    return f"{variant_name(cfg.agent)}-{what}-{goals}-s{cfg.seed}"
 
 
 class Progress:
