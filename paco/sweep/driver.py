@@ -187,57 +187,14 @@ def drive(sweep: Sweep, runner: Runner, max_retries: int, progress: bool = True)
     Returns 0 when all are done, 1 when some failed, 130 when interrupted (SIGINT or SIGTERM;
     running trials write a checkpoint first, and ``--resume`` continues them).
     """
-    by_name = {t.name: t for t in sweep.trials}
-    todo = [t for t in sweep.trials if t.state != "done"]
-    tries = dict.fromkeys(by_name, 0)
-    log_size: dict[str, int] = {}
     view = Progress(sweep.trials, progress)
     start = time.time()
-
-    def submit(t: Trial) -> None:
-        tries[t.name] += 1
-        t.attempts += 1
-        t.state = "queued"
-        log_size[t.name] = _size(sweep.root / f"{t.name}.log")
-        runner.submit(sweep.job(t))
-
+    attempts = _Attempts(sweep, runner, max_retries, view)
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
-    active = {t.name for t in todo}
     try:
-        for t in todo:
-            submit(t)
-        sweep.save()
-        view.update()
-        while active:
-            for name, outcome in runner.poll(POLL_SECONDS):
-                t = by_name[name]
-                _record(t, outcome)
-                if t.state == "done":
-                    active.discard(name)
-                elif tries[name] <= max_retries:
-                    view.write(f"{name}: {t.error}; retrying from its newest checkpoint "
-                               f"(retry {tries[name]} of {max_retries})")
-                    submit(t)
-                else:
-                    t.state = "failed"
-                    active.discard(name)
-            for name in active:
-                _follow(by_name[name], sweep.root, log_size[name])
-            sweep.save()
-            view.update()
+        attempts.run()
     except KeyboardInterrupt:
-        view.write("interrupted: stopping the running trials (each writes a checkpoint)")
-        runner.stop()
-        for name in active:
-            t = by_name[name]
-            if t.state == "queued":  # this attempt never started
-                t.attempts -= 1
-                t.state = "pending"
-            else:  # it ended without an outcome
-                t.returncodes.append(None)
-                t.state = "interrupted"
-            t.env_steps, t.success = last_metrics(sweep.root / name)
-        sweep.save()
+        attempts.stop()
         view.close()
         summary(sweep, time.time() - start)
         print(f"\ncontinue with: paco sweep --resume {sweep.root}")
@@ -248,6 +205,70 @@ def drive(sweep: Sweep, runner: Runner, max_retries: int, progress: bool = True)
     view.close()
     summary(sweep, time.time() - start)
     return 0 if all(t.state == "done" for t in sweep.trials) else 1
+
+
+class _Attempts:
+    """The steps of `drive`: submit the trials, settle each outcome (done, retry or failed),
+    follow the running ones, and stop them all when interrupted."""
+
+    def __init__(self, sweep: Sweep, runner: Runner, max_retries: int, view: Progress) -> None:
+        self.sweep, self.runner, self.max_retries, self.view = sweep, runner, max_retries, view
+        self.by_name = {t.name: t for t in sweep.trials}
+        self.tries = dict.fromkeys(self.by_name, 0)
+        self.log_size: dict[str, int] = {}
+        self.todo = [t for t in sweep.trials if t.state != "done"]
+        self.active = {t.name for t in self.todo}
+
+    def submit(self, t: Trial) -> None:
+        """Queue a new attempt of the trial, noting its log's size to see when it starts."""
+        self.tries[t.name] += 1
+        t.attempts += 1
+        t.state = "queued"
+        self.log_size[t.name] = _size(self.sweep.root / f"{t.name}.log")
+        self.runner.submit(self.sweep.job(t))
+
+    def run(self) -> None:
+        """Submit the unfinished trials, then poll, settle and follow until none is active."""
+        for t in self.todo:
+            self.submit(t)
+        self.sweep.save()
+        self.view.update()
+        while self.active:
+            for name, outcome in self.runner.poll(POLL_SECONDS):
+                self.settle(name, outcome)
+            for name in self.active:
+                _follow(self.by_name[name], self.sweep.root, self.log_size[name])
+            self.sweep.save()
+            self.view.update()
+
+    def settle(self, name: str, outcome: dict[str, Any] | BaseException) -> None:
+        """Record how an attempt ended: done, a retry while retries are left, else failed."""
+        t = self.by_name[name]
+        _record(t, outcome)
+        if t.state == "done":
+            self.active.discard(name)
+        elif self.tries[name] <= self.max_retries:
+            self.view.write(f"{name}: {t.error}; retrying from its newest checkpoint "
+                            f"(retry {self.tries[name]} of {self.max_retries})")
+            self.submit(t)
+        else:
+            t.state = "failed"
+            self.active.discard(name)
+
+    def stop(self) -> None:
+        """Stop the running trials and record where each active one was left."""
+        self.view.write("interrupted: stopping the running trials (each writes a checkpoint)")
+        self.runner.stop()
+        for name in self.active:
+            t = self.by_name[name]
+            if t.state == "queued":  # this attempt never started
+                t.attempts -= 1
+                t.state = "pending"
+            else:  # it ended without an outcome
+                t.returncodes.append(None)
+                t.state = "interrupted"
+            t.env_steps, t.success = last_metrics(self.sweep.root / name)
+        self.sweep.save()
 
 
 def _raise_interrupt(signum: int, frame: object) -> None:
