@@ -45,7 +45,7 @@ from paco.errors import PacoError
 from paco.evaluate import evaluate
 from paco.logger import RunLogger, run_logger
 from paco.policy import agent_from_checkpoint, load_checkpoint
-from paco.train import checkpoint_payload, run_record, seed_everything
+from paco.run_folder import checkpoint_payload, run_record, seed_everything
 
 SCORE_SEED = 2_000_003
 """Offset of the reset seed of the scoring episodes (kept apart from the success tables')."""

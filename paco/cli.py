@@ -244,7 +244,8 @@ def run_train(args: argparse.Namespace) -> int:
     from paco.checkpoint import DEFAULT_ROOT
     from paco.envs import task_list
     from paco.evaluate import format_table
-    from paco.train import read_run_config, train
+    from paco.run_folder import read_run_config
+    from paco.train import train
 
     if args.resume:
         run_dir = args.resume

@@ -1,26 +1,16 @@
 """The training loop: collect with one env per task, update, evaluate, checkpoint, resume.
 
-A run folder holds ``config.json`` (full config, versions, Meta-World settings, seed),
-``metrics.csv`` (one row per evaluation), ``checkpoints/step_<env steps>.ckpt`` (the newest
-few), ``checkpoints/best.ckpt`` (the best evaluation so far) and ``tb/`` (the training curves,
-TensorBoard event files; see `paco.logger`).
+What the run folder holds, and how it is read and written, is in `paco.run_folder`.
 """
 
 from __future__ import annotations
 
-import contextlib
-import csv
-import io
-import json
-import platform
-import random
 import resource
 import shutil
 import signal
 import sys
 import time
 from dataclasses import dataclass, replace
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -30,27 +20,13 @@ from tqdm import tqdm
 
 from paco.agent import MASKED_STREAK_WARNING, MultiTaskSAC
 from paco.buffer import TaskReplayBuffer
-from paco.checkpoint import (
-    CONFIG_FILE,
-    METRICS_FILE,
-    BrokenCheckpointError,
-    atomic_write_bytes,
-    atomic_write_json,
-    best_checkpoint,
-    checkpoint_name,
-    first_non_finite,
-    read_checkpoint,
-    run_checkpoints,
-    save_checkpoint,
-    selection_of,
-)
-from paco.config import TrainConfig, from_dict, replay_capacity, to_dict, validate
+from paco.checkpoint import METRICS_FILE, first_non_finite, run_checkpoints
+from paco.config import TrainConfig, replay_capacity, validate
 from paco.envs import (
     ACTION_DIM,
     OBS_DIM,
     env_rng_state,
     make_vector_env,
-    metaworld_settings,
     restore_env_rng_state,
     step_success,
     task_list,
@@ -60,25 +36,29 @@ from paco.errors import PacoError
 from paco.evaluate import Rollouts, evaluate_rollouts
 from paco.fastpath import one_blas_thread
 from paco.figures import composition_image
-from paco.logger import RunLogger, check_wandb, new_wandb_id, run_logger
+from paco.logger import RunLogger, check_wandb, run_logger
 from paco.policy import agent_from_checkpoint
+from paco.run_folder import (
+    MetricsLog,
+    checkpoint_payload,
+    is_new_best,
+    newest_valid_checkpoint,
+    prepare_run_dir,
+    read_best,
+    read_run_config,
+    restore_rng,
+    save_best,
+    save_step_checkpoint,
+    seed_everything,
+    to_cpu,
+    weigh_resumed,
+    write_run_config,
+)
 
-KEEP_CHECKPOINTS = 3
 PHASES = ("act", "env", "store", "sample", "update", "log", "eval", "other")
 """The phases of the training loop that `PhaseClock` times (``log``: the training curves, each
 update's statistics summed and each point sent)."""
 EVAL_SEED_OFFSET = 1_000_003
-
-
-def versions() -> dict[str, str]:
-    """Versions of paco and of what its results depend on."""
-    out = {"python": platform.python_version()}
-    for pkg in ("paco", "torch", "metaworld", "mujoco", "gymnasium", "numpy"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
 
 
 def resolve_device(name: str) -> torch.device:
@@ -137,223 +117,6 @@ class _StopFlag:
               "(press Ctrl-C again to exit at once)", file=sys.stderr)
 
 
-def seed_everything(seed: int) -> np.random.Generator:
-    random.seed(seed)
-    torch.manual_seed(seed)
-    return np.random.default_rng(seed)
-
-
-def rng_state(np_rng: np.random.Generator) -> dict[str, Any]:
-    """Every random stream a resume must continue: torch's (the CUDA ones too, which draw the
-    batches and the update's noise on a GPU), NumPy's run generator and Python's."""
-    state = {
-        "torch": torch.get_rng_state(),
-        "numpy": json.dumps(np_rng.bit_generator.state),
-        "python": json.dumps(random.getstate()),
-    }
-    if torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _restore_rng(state: dict[str, Any], np_rng: np.random.Generator) -> None:
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():  # a GPU run resumed on a GPU
-        for device, cuda_state in enumerate(state["cuda"][: torch.cuda.device_count()]):
-            torch.cuda.set_rng_state(cuda_state, device)
-    np_rng.bit_generator.state = json.loads(state["numpy"])
-    py = json.loads(state["python"])
-    random.setstate((py[0], tuple(py[1]), py[2]))
-
-
-class MetricsLog:
-    """``metrics.csv``, rewritten atomically on every row, so it never holds a partial line."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.rows: list[dict[str, Any]] = []
-
-    def load(self, up_to_env_steps: int) -> None:
-        """Keep the rows up to a checkpoint's step (later ones are redone after resume)."""
-        if not self.path.exists():
-            return
-        try:
-            with open(self.path, newline="") as f:
-                self.rows = [r for r in csv.DictReader(f)
-                             if int(r["env_steps"]) <= up_to_env_steps]
-        except (KeyError, TypeError, ValueError, csv.Error, UnicodeDecodeError) as e:
-            raise PacoError(f"cannot resume: {self.path} is not a readable metrics file ({e}); "
-                            "move it aside to start the metrics afresh") from None
-        self._write()
-
-    def append(self, row: dict[str, Any]) -> None:
-        self.rows.append(row)
-        self._write()
-
-    def _write(self) -> None:
-        if not self.rows:
-            atomic_write_bytes(self.path, b"")
-            return
-        buf = io.StringIO()
-        # every row's columns: rows read back from an older run may lack newer columns
-        columns = list(dict.fromkeys(k for row in self.rows for k in row))
-        writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(self.rows)
-        atomic_write_bytes(self.path, buf.getvalue().encode())
-
-
-def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
-    """Refuse to clobber an existing run unless ``--resume`` or ``--overwrite`` says so."""
-    if resume:
-        for stale in run_dir.rglob(".*.tmp"):  # left by a write that a kill interrupted
-            stale.unlink(missing_ok=True)
-        return
-    if run_dir.exists() and not run_dir.is_dir():
-        raise PacoError(f"run folder {run_dir} is a file, not a folder")
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not overwrite:
-            raise PacoError(
-                f"run folder {run_dir} already exists; use --resume to continue it or "
-                "--overwrite to replace it"
-            )
-        shutil.rmtree(run_dir)
-    try:
-        (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise PacoError(f"cannot create run folder {run_dir}: {e.strerror}") from None
-
-
-def write_run_config(run_dir: Path, config: TrainConfig, tasks: list[str],
-                     device: object) -> dict[str, Any]:
-    """``config.json``: the full config, versions, Meta-World settings; resumes are appended.
-    A run that logs to W&B keeps the id of its W&B run there. Returns what it wrote."""
-    path = run_dir / CONFIG_FILE
-    now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    old = json.loads(path.read_text()) if path.exists() else {}
-    record = run_record(config, tasks, device) | {
-        "created": old.get("created", now),
-        "resumed": old.get("resumed", []) + ([now] if old else []),
-    }
-    wandb_id = old.get("wandb_run_id") or (new_wandb_id() if config.log.wandb else None)
-    if wandb_id:
-        record["wandb_run_id"] = wandb_id
-    atomic_write_json(path, record)
-    return record
-
-
-def run_record(config: TrainConfig, tasks: list[str], device: object) -> dict[str, Any]:
-    """What ``config.json`` says of any run: config, tasks, seed, versions, Meta-World settings."""
-    return {
-        "config": to_dict(config),
-        "tasks": list(tasks),
-        "seed": config.seed,
-        "versions": versions(),
-        "metaworld": metaworld_settings(config.env),
-        "device": str(device),
-    }
-
-
-def checkpoint_payload(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], env_steps: int,
-                       updates: int, np_rng: np.random.Generator) -> dict[str, Any]:
-    """A checkpoint's contents, on CPU; ``paco train`` adds the buffer and env RNG to it."""
-    return {
-        "format": 1,
-        "tasks": list(tasks),
-        "config": to_dict(config),
-        "versions": versions(),
-        "env_steps": env_steps,
-        "updates": updates,
-        "agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
-        "optimizers": {k: _to_cpu(o.state_dict()) for k, o in agent.optimizers().items()},
-        "rng": rng_state(np_rng),
-    }
-
-
-def _newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
-    """The newest checkpoint that reads back. A broken one is renamed ``*.corrupt`` (kept, but
-    no longer counted among the newest checkpoints a run keeps); one that could not be read
-    at all (permissions, I/O) is only skipped."""
-    for path in reversed(run_checkpoints(run_dir)):
-        try:
-            return read_checkpoint(path)
-        except PacoError as e:
-            print(f"warning: {e}{_set_aside(path, e)}; trying an older checkpoint", file=sys.stderr)
-    return None
-
-
-def _set_aside(path: Path, e: PacoError) -> str:
-    """Rename a broken checkpoint ``*.corrupt`` (kept, never read as a checkpoint again) and
-    say so for the warning; one that could not be read at all is left where it is."""
-    if isinstance(e, BrokenCheckpointError):
-        aside = path.with_name(path.name + ".corrupt")
-        with contextlib.suppress(OSError):
-            path.rename(aside)
-            return f"; moved it aside to {aside.name}"
-    return ""
-
-
-def is_new_best(score: float, best: dict[str, Any] | None) -> bool:
-    """Whether an evaluation's mean success replaces ``best``, the record of the best so far
-    (None before the first); ties go to the later evaluation, the one trained longer."""
-    return best is None or score >= best["mean_success"]
-
-
-def save_best(run_dir: Path, payload: dict[str, Any], score: float) -> dict[str, Any]:
-    """Write ``checkpoints/best.ckpt`` from a step checkpoint's payload, with the score it was
-    chosen on; return that record. It leaves out the replay buffer: nothing resumes from it."""
-    record = {"mean_success": score, "env_steps": payload["env_steps"]}
-    body = {k: v for k, v in payload.items() if k != "buffer"}
-    save_checkpoint(best_checkpoint(run_dir), body | {"best": record})
-    return record
-
-
-def read_best(run_dir: Path) -> dict[str, Any] | None:
-    """The score a run's best.ckpt was chosen on (see `selection_of`), so a resumed run knows
-    the score to beat; None if it has none. A broken one is moved aside, and one that cannot
-    be read is skipped, with a one-line warning: the run goes on as if it had no best."""
-    path = best_checkpoint(run_dir)
-    if not path.exists():
-        return None
-    try:
-        record = selection_of(read_checkpoint(path), path)
-        if record is None:
-            raise BrokenCheckpointError(f"{path} holds no score it was chosen on")
-        return record
-    except PacoError as e:
-        print(f"warning: {e}{_set_aside(path, e)}; going on with no best checkpoint so far",
-              file=sys.stderr)
-        return None
-
-
-def _weigh_resumed(run_dir: Path, ckpt: dict[str, Any], rows: list[dict[str, Any]],
-                   best: dict[str, Any] | None) -> dict[str, Any] | None:
-    """The best so far, once the resumed checkpoint's own evaluation (its metrics row, if it has
-    one) is weighed again: a kill between writing it and best.ckpt, or a run from before paco
-    kept a best, would otherwise lose it. A best as late or later stays as it is."""
-    steps = ckpt["env_steps"]
-    if not rows or int(rows[-1]["env_steps"]) != steps:
-        return best
-    if best is not None and best["env_steps"] >= steps:
-        return best
-    score = float(rows[-1]["mean_success"])
-    if is_new_best(score, best):
-        return save_best(run_dir, ckpt, score)
-    return best
-
-
-def read_run_config(run_dir: Path) -> TrainConfig:
-    """The config saved in a run folder's ``config.json``; a missing or broken one is an error."""
-    path = Path(run_dir) / CONFIG_FILE
-    try:
-        return from_dict(json.loads(path.read_text())["config"])
-    except FileNotFoundError:
-        raise PacoError(f"cannot resume: {run_dir} is not a paco run folder (no {CONFIG_FILE})") \
-            from None
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, PacoError) as e:
-        raise PacoError(f"cannot resume: {path} is not a readable paco run config ({e})") from None
-
-
 def train(
     config: TrainConfig | None,
     run_dir: Path,
@@ -389,7 +152,7 @@ def train(
     num_tasks = len(tasks)
     device = resolve_device(config.device)  # before the run folder: a bad device leaves none
     prepare_run_dir(run_dir, resume, overwrite)
-    ckpt = _newest_valid_checkpoint(run_dir) if resume else None
+    ckpt = newest_valid_checkpoint(run_dir) if resume else None
     if ckpt is not None and ckpt["env_steps"] >= config.total_steps:
         done = ckpt["env_steps"]
         if config.total_steps != saved.total_steps:
@@ -401,7 +164,7 @@ def train(
               f"N > {done} to train it further", file=sys.stderr)
         log = MetricsLog(run_dir / METRICS_FILE)
         log.load(done)
-        _weigh_resumed(run_dir, ckpt, log.rows, read_best(run_dir))
+        weigh_resumed(run_dir, ckpt, log.rows, read_best(run_dir))
         last = log.rows[-1] if log.rows else {}
         success = np.array([float(last.get(f"success_{t}") or "nan") for t in tasks])
         return RunResult(run_dir, tasks, success, done, 0.0, agent_from_checkpoint(ckpt, run_dir))
@@ -417,7 +180,7 @@ def train(
     if ckpt is not None:
         agent = agent_from_checkpoint(ckpt, run_dir, device)
         env_steps, updates = ckpt["env_steps"], ckpt["updates"]
-        _restore_rng(ckpt["rng"], np_rng)
+        restore_rng(ckpt["rng"], np_rng)
         if "buffer" in ckpt:
             buffer.load_state_dict(ckpt["buffer"])
         metrics.load(env_steps)
@@ -427,7 +190,7 @@ def train(
         metrics.load(0)
     best = read_best(run_dir) if resume else None
     if ckpt is not None:
-        best = _weigh_resumed(run_dir, ckpt, metrics.rows, best)
+        best = weigh_resumed(run_dir, ckpt, metrics.rows, best)
     record = write_run_config(run_dir, config, tasks, device)
     try:
         logger = run_logger(run_dir, config.log, record, resume_step=env_steps if resume else None)
@@ -467,19 +230,17 @@ def train(
     def checkpoint(score: float | None = None) -> None:
         """The step checkpoint, and best.ckpt too when an evaluation's ``score`` ties or beats
         the best so far (written second, so a kill between the two loses no best for good:
-        see `_weigh_resumed`)."""
+        see `weigh_resumed`)."""
         nonlocal best
         payload = checkpoint_payload(agent, config, tasks, env_steps, updates, np_rng)
         if config.save_buffer:
-            payload["buffer"] = _to_cpu(buffer.state_dict())
+            payload["buffer"] = to_cpu(buffer.state_dict())
         if vstep % config.env.episode_length == 0 and pre_reset_env_rng is not None:
             payload["env_rng"] = pre_reset_env_rng
         bad = first_non_finite(payload)
         if bad:
             raise diverged(f"{bad} is NaN or Inf")
-        save_checkpoint(run_dir / "checkpoints" / checkpoint_name(env_steps), payload)
-        for old in run_checkpoints(run_dir)[:-KEEP_CHECKPOINTS]:
-            old.unlink(missing_ok=True)
+        save_step_checkpoint(run_dir, payload)
         if score is not None and is_new_best(score, best):
             best = save_best(run_dir, payload, score)
 
@@ -697,16 +458,6 @@ def _log_extremes(run_dir: Path, row: dict[str, Any], tasks: list[str], extreme_
             f.write("".join(line + "\n" for line in lines))
         for line in lines:
             tqdm.write(line, file=sys.stderr)
-
-
-def _to_cpu(obj: Any) -> Any:
-    if isinstance(obj, torch.Tensor):
-        return obj.detach().cpu()
-    if isinstance(obj, dict):
-        return {k: _to_cpu(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return type(obj)(_to_cpu(v) for v in obj)
-    return obj
 
 
 class _StatsAccumulator:

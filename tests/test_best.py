@@ -32,7 +32,8 @@ from paco.cli import main
 from paco.config import BEST_EVAL_SEED, EVAL_SEED, TrainConfig, preset
 from paco.envs import make_vector_env, reseed_goal_draws
 from paco.errors import PacoError
-from paco.train import is_new_best, read_best, save_best, train
+from paco.run_folder import is_new_best, read_best, save_best
+from paco.train import train
 
 TASKS = ("drawer-close-v3", "reach-v3")
 FLAGS = ["--preset", "smoke", "--tasks", ",".join(TASKS), "--seed", "4", "--eval-every", "100",

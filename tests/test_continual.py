@@ -23,7 +23,7 @@ from paco.cli import main
 from paco.config import EnvConfig, apply_overrides, preset
 from paco.envs import ACTION_DIM, OBS_DIM
 from paco.errors import PacoError
-from paco.train import checkpoint_payload
+from paco.run_folder import checkpoint_payload
 
 
 @pytest.fixture(scope="module", autouse=True)

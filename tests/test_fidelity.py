@@ -43,7 +43,8 @@ from paco.errors import PacoError
 from paco.fastpath import one_blas_thread
 from paco.nn import CLIPPED_LOG_STD_MAX, CLIPPED_LOG_STD_MIN, linear_layers
 from paco.policy import agent_from_checkpoint
-from paco.train import read_run_config, train
+from paco.run_folder import read_run_config
+from paco.train import train
 
 OFFICIAL = {
     "buffer_per_task": 1_000_000,  # replay_buffer_length=1000000 per env, 10 envs, 10 tasks

@@ -140,7 +140,7 @@ def test_rng_state_round_trips_every_stream():
     """A resume continues torch's, NumPy's and Python's streams (and CUDA's on a GPU)."""
     import random
 
-    from paco.train import _restore_rng, rng_state
+    from paco.run_folder import restore_rng, rng_state
 
     np_rng = np.random.default_rng(3)
     if torch.cuda.is_available():
@@ -155,5 +155,5 @@ def test_rng_state_round_trips_every_stream():
         return out
 
     first = draws()
-    _restore_rng(state, np_rng)
+    restore_rng(state, np_rng)
     assert draws() == first
