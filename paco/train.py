@@ -1,6 +1,9 @@
 """The training loop: collect with one env per task, update, evaluate, checkpoint, resume.
 
-What the run folder holds, and how it is read and written, is in `paco.run_folder`.
+`train` checks what it is asked to do and hands the run to a `_Trainer`, whose loop reads as
+its phases: start (or resume), then per vector step collect, learn, the training curves'
+point, and evaluate and checkpoint. What the run folder holds, and how it is read and written,
+is in `paco.run_folder`.
 """
 
 from __future__ import annotations
@@ -137,6 +140,22 @@ def train(
     (``config.log``).
     """
     run_dir = Path(run_dir)
+    config, saved = _run_config(config, run_dir, resume)
+    tasks = list(task_list(config.env))
+    device = resolve_device(config.device)  # before the run folder: a bad device leaves none
+    prepare_run_dir(run_dir, resume, overwrite)
+    ckpt = newest_valid_checkpoint(run_dir) if resume else None
+    if ckpt is not None and ckpt["env_steps"] >= config.total_steps:
+        return _finished_run(run_dir, config, saved, ckpt, tasks)
+    trainer = _Trainer(config, run_dir, tasks, device, progress=progress, fault=fault,
+                       timings=timings)
+    return trainer.run(ckpt, resume)
+
+
+def _run_config(config: TrainConfig | None, run_dir: Path,
+                resume: bool) -> tuple[TrainConfig, TrainConfig | None]:
+    """The validated config a run trains with, and (on resume) the one its folder saved."""
+    saved = None
     if resume:
         saved = read_run_config(run_dir)
         if config is not None and (replace(config, total_steps=0, log=saved.log)
@@ -148,178 +167,284 @@ def train(
     config = validate(config)
     if config.log.wandb:
         check_wandb()
-    tasks = list(task_list(config.env))
-    num_tasks = len(tasks)
-    device = resolve_device(config.device)  # before the run folder: a bad device leaves none
-    prepare_run_dir(run_dir, resume, overwrite)
-    ckpt = newest_valid_checkpoint(run_dir) if resume else None
-    if ckpt is not None and ckpt["env_steps"] >= config.total_steps:
-        done = ckpt["env_steps"]
-        if config.total_steps != saved.total_steps:
-            raise PacoError(f"--steps {config.total_steps} is not above the {done} env steps "
-                            f"{run_dir} has done")
-        # Nothing to train (a run stopped after its last checkpoint, or resumed twice): report
-        # the final evaluation it logged.
-        print(f"{run_dir} is already finished at {done} env steps; pass --steps N with "
-              f"N > {done} to train it further", file=sys.stderr)
-        log = MetricsLog(run_dir / METRICS_FILE)
-        log.load(done)
-        weigh_resumed(run_dir, ckpt, log.rows, read_best(run_dir))
-        last = log.rows[-1] if log.rows else {}
-        success = np.array([float(last.get(f"success_{t}") or "nan") for t in tasks])
-        return RunResult(run_dir, tasks, success, done, 0.0, agent_from_checkpoint(ckpt, run_dir))
-    if progress:
-        print(f"run folder: {run_dir}", file=sys.stderr)
-    np_rng = seed_everything(config.seed)
+    return config, saved
 
-    agent = MultiTaskSAC(config.agent, num_tasks, OBS_DIM, ACTION_DIM)
-    buffer = TaskReplayBuffer(num_tasks, replay_capacity(config, num_tasks), OBS_DIM, ACTION_DIM,
-                              device)
-    metrics = MetricsLog(run_dir / METRICS_FILE)
-    env_steps = updates = 0
-    if ckpt is not None:
-        agent = agent_from_checkpoint(ckpt, run_dir, device)
-        env_steps, updates = ckpt["env_steps"], ckpt["updates"]
-        restore_rng(ckpt["rng"], np_rng)
+
+def _finished_run(run_dir: Path, config: TrainConfig, saved: TrainConfig | None,
+                  ckpt: dict[str, Any], tasks: list[str]) -> RunResult:
+    """Nothing to train (a run stopped after its last checkpoint, or resumed twice): report
+    the final evaluation it logged."""
+    done = ckpt["env_steps"]
+    if config.total_steps != saved.total_steps:
+        raise PacoError(f"--steps {config.total_steps} is not above the {done} env steps "
+                        f"{run_dir} has done")
+    print(f"{run_dir} is already finished at {done} env steps; pass --steps N with "
+          f"N > {done} to train it further", file=sys.stderr)
+    log = MetricsLog(run_dir / METRICS_FILE)
+    log.load(done)
+    weigh_resumed(run_dir, ckpt, log.rows, read_best(run_dir))
+    last = log.rows[-1] if log.rows else {}
+    success = np.array([float(last.get(f"success_{t}") or "nan") for t in tasks])
+    return RunResult(run_dir, tasks, success, done, 0.0, agent_from_checkpoint(ckpt, run_dir))
+
+
+class _Trainer:
+    """One run of the training loop, from its start (or resume) to its last checkpoint.
+
+    `run` reads as the loop's phases, in the order the work happens; each phase keeps its
+    own timing marks (`PhaseClock`) and its own checks that training has not diverged.
+    """
+
+    def __init__(self, config: TrainConfig, run_dir: Path, tasks: list[str],
+                 device: torch.device, *, progress: bool, fault: FaultInjection | None,
+                 timings: dict[str, float] | None) -> None:
+        self.config = config
+        self.run_dir = run_dir
+        self.tasks = tasks
+        self.num_tasks = len(tasks)
+        self.device = device
+        self.progress = progress
+        self.fault = fault
+        self.timings = timings
+        self.stopped_by_signal: int | None = None
+
+    def run(self, ckpt: dict[str, Any] | None, resume: bool) -> RunResult:
+        self.start(ckpt, resume)
+        with _StopFlag() as stop, one_blas_thread(), self.logger:
+            while self.vstep < self.total_vsteps and stop.signum is None:
+                self.collect()
+                if self.vstep >= self.config.exploration_steps:
+                    self.learn()
+                self.bar.update(self.num_tasks)
+                if self._curve_point_due():
+                    self.log_curves()
+                if self._evaluation_due():
+                    self.evaluate_and_checkpoint()
+                self.clock.mark("other")
+            if stop.signum is not None:
+                self.stop(stop.signum)
+        return self.finish()
+
+    # start or resume
+
+    def start(self, ckpt: dict[str, Any] | None, resume: bool) -> None:
+        """Seed, build the agent and the replay buffer, restore ``ckpt`` if there is one, write
+        config.json, open the logger and the envs, and start the clocks."""
+        config, num_tasks = self.config, self.num_tasks
+        if self.progress:
+            print(f"run folder: {self.run_dir}", file=sys.stderr)
+        self.np_rng = seed_everything(config.seed)
+        self.agent = MultiTaskSAC(config.agent, num_tasks, OBS_DIM, ACTION_DIM)
+        self.buffer = TaskReplayBuffer(num_tasks, replay_capacity(config, num_tasks), OBS_DIM,
+                                       ACTION_DIM, self.device)
+        self.metrics = MetricsLog(self.run_dir / METRICS_FILE)
+        self.env_steps = self.updates = 0
+        if ckpt is not None:
+            self._restore(ckpt)
+        elif resume:
+            print(f"no valid checkpoint in {self.run_dir}; starting it from step 0",
+                  file=sys.stderr)
+            self.metrics.load(0)
+        self.best = read_best(self.run_dir) if resume else None
+        if ckpt is not None:
+            self.best = weigh_resumed(self.run_dir, ckpt, self.metrics.rows, self.best)
+        self.logger = self._open_logger(resume)
+        self.agent.to(self.device)
+        self._open_envs(ckpt)
+        self._start_clocks()
+
+    def _restore(self, ckpt: dict[str, Any]) -> None:
+        """The agent, the step counts, the random streams, the buffer (if it was saved) and
+        the metrics rows of the checkpoint a run resumes from."""
+        self.agent = agent_from_checkpoint(ckpt, self.run_dir, self.device)
+        self.env_steps, self.updates = ckpt["env_steps"], ckpt["updates"]
+        restore_rng(ckpt["rng"], self.np_rng)
         if "buffer" in ckpt:
-            buffer.load_state_dict(ckpt["buffer"])
-        metrics.load(env_steps)
-        print(f"resuming {run_dir} at {env_steps} env steps", file=sys.stderr)
-    elif resume:
-        print(f"no valid checkpoint in {run_dir}; starting it from step 0", file=sys.stderr)
-        metrics.load(0)
-    best = read_best(run_dir) if resume else None
-    if ckpt is not None:
-        best = weigh_resumed(run_dir, ckpt, metrics.rows, best)
-    record = write_run_config(run_dir, config, tasks, device)
-    try:
-        logger = run_logger(run_dir, config.log, record, resume_step=env_steps if resume else None)
-    except PacoError:
-        if not resume:  # a new run that cannot log leaves no folder: the same command runs again
-            shutil.rmtree(run_dir, ignore_errors=True)
-        raise
-    agent.to(device)
+            self.buffer.load_state_dict(ckpt["buffer"])
+        self.metrics.load(self.env_steps)
+        print(f"resuming {self.run_dir} at {self.env_steps} env steps", file=sys.stderr)
 
-    envs = make_vector_env(tasks, config.env, config.seed)
-    eval_envs = make_vector_env(tasks, config.env, config.seed)
-    per_task_batch = max(1, config.agent.batch_size // num_tasks)
-    total_vsteps = -(-config.total_steps // num_tasks)
-    vstep = env_steps // num_tasks
-    fault_index = tasks.index(fault.task) if fault else None
+    def _open_logger(self, resume: bool) -> RunLogger:
+        record = write_run_config(self.run_dir, self.config, self.tasks, self.device)
+        try:
+            return run_logger(self.run_dir, self.config.log, record,
+                              resume_step=self.env_steps if resume else None)
+        except PacoError:
+            if not resume:  # a new run that cannot log leaves no folder: the same command runs again
+                shutil.rmtree(self.run_dir, ignore_errors=True)
+            raise
 
-    if ckpt is not None and "env_rng" in ckpt:
-        # The checkpoint fell on an episode boundary: redo the same reset, exactly.
-        restore_env_rng_state(envs, ckpt["env_rng"])
-        obs, _ = envs.reset()
-    else:  # a fresh run, or a stop mid-episode: start new, seeded episodes
-        obs, _ = envs.reset(seed=[config.seed * 7919 + vstep + i for i in range(num_tasks)])
-    pre_reset_env_rng: str | None = None
-    stats = _StatsAccumulator(num_tasks, device)
-    last_success = float(metrics.rows[-1]["mean_success"]) if metrics.rows else float("nan")
-    bar = tqdm(total=total_vsteps * num_tasks, initial=env_steps, unit="step", unit_scale=True,
-               dynamic_ncols=True, disable=not progress, file=sys.stderr, mininterval=1.0)
-    bar.set_postfix_str(f"success={last_success:.2f}")
-    start, timer_steps = time.time(), env_steps
-    result = RunResult(run_dir, tasks, np.full(num_tasks, np.nan), env_steps, 0.0)
+    def _open_envs(self, ckpt: dict[str, Any] | None) -> None:
+        config, num_tasks = self.config, self.num_tasks
+        self.envs = make_vector_env(self.tasks, config.env, config.seed)
+        self.eval_envs = make_vector_env(self.tasks, config.env, config.seed)
+        self.per_task_batch = max(1, config.agent.batch_size // num_tasks)
+        self.total_vsteps = -(-config.total_steps // num_tasks)
+        self.vstep = self.env_steps // num_tasks
+        self.fault_index = self.tasks.index(self.fault.task) if self.fault else None
+        if ckpt is not None and "env_rng" in ckpt:
+            # The checkpoint fell on an episode boundary: redo the same reset, exactly.
+            restore_env_rng_state(self.envs, ckpt["env_rng"])
+            self.obs, _ = self.envs.reset()
+        else:  # a fresh run, or a stop mid-episode: start new, seeded episodes
+            self.obs, _ = self.envs.reset(
+                seed=[config.seed * 7919 + self.vstep + i for i in range(num_tasks)])
+        self.pre_reset_env_rng: str | None = None
 
-    def diverged(what: str) -> PacoError:
-        kept = run_checkpoints(run_dir)
-        last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
-        return PacoError(f"training diverged at {env_steps} env steps: {what}{last}")
+    def _start_clocks(self) -> None:
+        """The running statistics, the progress bar, the training curves and the clocks."""
+        config, device = self.config, self.device
+        self.stats = _StatsAccumulator(self.num_tasks, device)
+        rows = self.metrics.rows
+        last_success = float(rows[-1]["mean_success"]) if rows else float("nan")
+        self.bar = tqdm(total=self.total_vsteps * self.num_tasks, initial=self.env_steps,
+                        unit="step", unit_scale=True, dynamic_ncols=True,
+                        disable=not self.progress, file=sys.stderr, mininterval=1.0)
+        self.bar.set_postfix_str(f"success={last_success:.2f}")
+        self.start_time, self.timer_steps = time.time(), self.env_steps
+        self.success = np.full(self.num_tasks, np.nan)
+        self.curves = _Curves(self.logger, self.tasks, device,
+                              draws_w=config.agent.network != "onehot")  # onehot W: the identity
+        self.clock = PhaseClock(sync=self.timings is not None and device.type == "cuda")
+        self.interval = _IntervalClock(self.clock, self.env_steps)
+        self.log_interval = _IntervalClock(self.clock, self.env_steps)
 
-    def checkpoint(score: float | None = None) -> None:
+    # collect
+
+    def collect(self) -> None:
+        """One env step of every task: act, step the envs, store the transitions."""
+        if (self.vstep + 1) % self.config.env.episode_length == 0:
+            self.pre_reset_env_rng = env_rng_state(self.envs)  # this step ends every episode
+        actions = self._act()
+        self.clock.mark("act")
+        next_obs, reward, terminated, truncated, info = self.envs.step(actions)
+        self.clock.mark("env")
+        self.buffer.add(obs=self.obs, action=actions, reward=reward,
+                        next_obs=true_next_obs(next_obs, info), done=terminated)
+        self.stats.add_train_success(step_success(info, self.num_tasks), terminated | truncated)
+        self.clock.mark("store")
+        self.obs = next_obs
+        self.vstep += 1
+        self.env_steps = self.vstep * self.num_tasks
+
+    def _act(self) -> np.ndarray:
+        """Uniform actions while exploring (if the config says so), else the actor's."""
+        config = self.config
+        if self.vstep < config.exploration_steps and config.warmup_actions == "uniform":
+            return self.np_rng.uniform(-1.0, 1.0, (self.num_tasks, ACTION_DIM)).astype(np.float32)
+        actions = self.agent.explore(self.obs, self.np_rng)
+        if not np.isfinite(actions).all():  # stop before NaN actions reach MuJoCo
+            raise self._diverged("the actor's actions are NaN or Inf")
+        return actions
+
+    # learn
+
+    def learn(self) -> None:
+        """One update on a batch drawn from every task's replay."""
+        scale = self._fault_scale()
+        batch = self.buffer.sample(self.per_task_batch)
+        self.clock.mark("sample")
+        update = self.agent.update(batch, loss_scale=scale)
+        self.stats.add_update(update)
+        self.updates += 1
+        self.clock.mark("update")
+        self.curves.add(update)
+        self.clock.mark("log")
+
+    def _fault_scale(self) -> torch.Tensor | None:
+        """The per-task critic-loss scale of the `FaultInjection`, once its step is reached."""
+        fault = self.fault
+        if fault is None or self.env_steps < fault.at_step:
+            return None
+        scale = torch.ones(self.num_tasks, device=self.device)
+        scale[self.fault_index] = fault.scale
+        return scale
+
+    # the training curves
+
+    def _curve_point_due(self) -> bool:
+        return self.logger.enabled and (
+            _crossed(self.env_steps, self.num_tasks, self.config.log.every)
+            or self.vstep == self.total_vsteps)
+
+    def log_curves(self) -> None:
+        self.clock.mark("other")
+        self.curves.point(self.env_steps, *self.log_interval.take(self.env_steps))
+        self.clock.mark("log")
+
+    # evaluate and checkpoint
+
+    def _evaluation_due(self) -> bool:
+        return (_crossed(self.env_steps, self.num_tasks, self.config.eval_every)
+                or self.vstep == self.total_vsteps)
+
+    def evaluate_and_checkpoint(self) -> None:
+        self.clock.mark("other")
+        rollouts, row = self.evaluate()
+        self.checkpoint(row["mean_success"])  # as metrics.csv has it, rounded
+        self.success = rollouts.success
+        self.bar.set_postfix_str(f"success={float(rollouts.success.mean()):.2f}")
+        self.clock.mark("eval")
+
+    def evaluate(self) -> tuple[Rollouts, dict[str, Any]]:
+        """Evaluate the agent on every task; append the metrics row, report the tasks whose
+        losses were extreme, and send the curves' evaluation point."""
+        config, env_steps = self.config, self.env_steps
+        # this update diverged: its actions must not reach MuJoCo
+        self._check_finite({"agent": self.agent.state_dict()})
+        rollouts = evaluate_rollouts(self.agent.eval_actions, self.eval_envs,
+                                     config.eval_episodes,
+                                     EVAL_SEED_OFFSET + config.seed * 7919 + self.vstep)
+        elapsed = time.time() - self.start_time
+        row = self.stats.row(env_steps, self.updates, self.tasks, rollouts.success, self.agent,
+                             (env_steps - self.timer_steps) / max(elapsed, 1e-9))
+        self.metrics.append(row | self.interval.row(env_steps))
+        _log_extremes(self.run_dir, row, self.tasks, config.agent.extreme_loss)
+        self.curves.evaluation(env_steps, rollouts, self.agent)  # flushed before the checkpoint
+        return rollouts, row
+
+    def checkpoint(self, score: float | None = None) -> None:
         """The step checkpoint, and best.ckpt too when an evaluation's ``score`` ties or beats
         the best so far (written second, so a kill between the two loses no best for good:
         see `weigh_resumed`)."""
-        nonlocal best
-        payload = checkpoint_payload(agent, config, tasks, env_steps, updates, np_rng)
-        if config.save_buffer:
-            payload["buffer"] = to_cpu(buffer.state_dict())
-        if vstep % config.env.episode_length == 0 and pre_reset_env_rng is not None:
-            payload["env_rng"] = pre_reset_env_rng
-        bad = first_non_finite(payload)
-        if bad:
-            raise diverged(f"{bad} is NaN or Inf")
-        save_step_checkpoint(run_dir, payload)
-        if score is not None and is_new_best(score, best):
-            best = save_best(run_dir, payload, score)
+        payload = checkpoint_payload(self.agent, self.config, self.tasks, self.env_steps,
+                                     self.updates, self.np_rng)
+        if self.config.save_buffer:
+            payload["buffer"] = to_cpu(self.buffer.state_dict())
+        if (self.vstep % self.config.env.episode_length == 0
+                and self.pre_reset_env_rng is not None):
+            payload["env_rng"] = self.pre_reset_env_rng
+        self._check_finite(payload)
+        save_step_checkpoint(self.run_dir, payload)
+        if score is not None and is_new_best(score, self.best):
+            self.best = save_best(self.run_dir, payload, score)
 
-    curves = _Curves(logger, tasks, device,
-                     draws_w=config.agent.network != "onehot")  # onehot W is the fixed identity
-    clock = PhaseClock(sync=timings is not None and device.type == "cuda")
-    interval, log_interval = _IntervalClock(clock, env_steps), _IntervalClock(clock, env_steps)
-    with _StopFlag() as stop, one_blas_thread(), logger:
-        while vstep < total_vsteps and stop.signum is None:
-            if (vstep + 1) % config.env.episode_length == 0:
-                pre_reset_env_rng = env_rng_state(envs)  # this step ends every episode
-            if vstep < config.exploration_steps and config.warmup_actions == "uniform":
-                actions = np_rng.uniform(-1.0, 1.0, (num_tasks, ACTION_DIM)).astype(np.float32)
-            else:
-                actions = agent.explore(obs, np_rng)
-                if not np.isfinite(actions).all():  # stop before NaN actions reach MuJoCo
-                    raise diverged("the actor's actions are NaN or Inf")
-            clock.mark("act")
-            next_obs, reward, terminated, truncated, info = envs.step(actions)
-            clock.mark("env")
-            buffer.add(obs=obs, action=actions, reward=reward,
-                       next_obs=true_next_obs(next_obs, info), done=terminated)
-            stats.add_train_success(step_success(info, num_tasks), terminated | truncated)
-            clock.mark("store")
-            obs = next_obs
-            vstep += 1
-            env_steps = vstep * num_tasks
-            if vstep >= config.exploration_steps:
-                scale = None
-                if fault is not None and env_steps >= fault.at_step:
-                    scale = torch.ones(num_tasks, device=device)
-                    scale[fault_index] = fault.scale
-                batch = buffer.sample(per_task_batch)
-                clock.mark("sample")
-                update = agent.update(batch, loss_scale=scale)
-                stats.add_update(update)
-                updates += 1
-                clock.mark("update")
-                curves.add(update)
-                clock.mark("log")
-            bar.update(num_tasks)
-            if logger.enabled and (_crossed(env_steps, num_tasks, config.log.every)
-                                   or vstep == total_vsteps):
-                clock.mark("other")
-                curves.point(env_steps, *log_interval.take(env_steps))
-                clock.mark("log")
-            if _crossed(env_steps, num_tasks, config.eval_every) or vstep == total_vsteps:
-                clock.mark("other")
-                bad = first_non_finite({"agent": agent.state_dict()})
-                if bad:  # this update diverged: its actions must not reach MuJoCo
-                    raise diverged(f"{bad} is NaN or Inf")
-                rollouts = evaluate_rollouts(agent.eval_actions, eval_envs, config.eval_episodes,
-                                             EVAL_SEED_OFFSET + config.seed * 7919 + vstep)
-                success = rollouts.success
-                elapsed = time.time() - start
-                row = stats.row(env_steps, updates, tasks, success, agent,
-                                (env_steps - timer_steps) / max(elapsed, 1e-9))
-                metrics.append(row | interval.row(env_steps))
-                _log_extremes(run_dir, row, tasks, config.agent.extreme_loss)
-                curves.evaluation(env_steps, rollouts, agent)  # flushed before the checkpoint
-                checkpoint(row["mean_success"])  # as metrics.csv has it, rounded
-                result.success = success
-                last_success = float(success.mean())
-                bar.set_postfix_str(f"success={last_success:.2f}")
-                clock.mark("eval")
-            clock.mark("other")
-        if stop.signum is not None:
-            logger.flush()
-            checkpoint()
-            result.stopped_by_signal = stop.signum
-    bar.close()
-    envs.close()
-    eval_envs.close()
-    if timings is not None:
-        timings.update(clock.totals)
-    result.env_steps = env_steps
-    result.agent = agent
-    result.wall_time = time.time() - start
-    return result
+    # the end
+
+    def stop(self, signum: int) -> None:
+        """A signal asked the run to stop: flush the curves and write a checkpoint."""
+        self.logger.flush()
+        self.checkpoint()
+        self.stopped_by_signal = signum
+
+    def finish(self) -> RunResult:
+        self.bar.close()
+        self.envs.close()
+        self.eval_envs.close()
+        if self.timings is not None:
+            self.timings.update(self.clock.totals)
+        return RunResult(self.run_dir, self.tasks, self.success, self.env_steps,
+                         time.time() - self.start_time, self.agent, self.stopped_by_signal)
+
+    def _check_finite(self, obj: Any) -> None:
+        bad = first_non_finite(obj)
+        if bad:
+            raise self._diverged(f"{bad} is NaN or Inf")
+
+    def _diverged(self, what: str) -> PacoError:
+        kept = run_checkpoints(self.run_dir)
+        last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
+        return PacoError(f"training diverged at {self.env_steps} env steps: {what}{last}")
 
 
 class PhaseClock:
