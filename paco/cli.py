@@ -7,20 +7,18 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
-import textwrap
-import time
-from collections.abc import Collection
-from pathlib import Path
-from typing import Any
 
-from paco.counts import count
 from paco.errors import PacoError
 
-# Subcommands that live in their own modules; each module defines add_arguments(parser)
-# (cheap, no heavy imports) and run(args) -> int.
-EXTERNAL_COMMANDS = {
+# paco/sweep/driver.py imports these from here; they live in paco.train_command.
+from paco.train_command import parse_fault, train_config_from_args  # noqa: F401
+
+# Each subcommand lives in its own module, which defines add_arguments(parser) (cheap, no
+# heavy imports) and run(args) -> int.
+COMMANDS = {
+    "train": ("paco.train_command", "train PaCo (or a variant) on Meta-World"),
+    "eval": ("paco.eval_command", "evaluate a checkpoint: per-task success table"),
     "extend": ("continual.cli", "learn new tasks inside Φ's subspace, growing Φ when needed"),
     "analyze": ("analysis.cli", "figures and tables from runs, checkpoints and the paper"),
     "bench": ("paco.bench", "benchmarks: PaCo against plain-MLP and per-sample baselines"),
@@ -33,105 +31,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _train_parser(sub: argparse._SubParsersAction) -> None:
-    from paco.config import PRESETS, field_docs
-
-    rows = "\n".join(
-        f"  {name:<32} {tp:<12} {default}"
-        + "".join(f"\n      {line}" for line in textwrap.wrap(doc, 82))
-        for name, tp, default, doc in field_docs())
-    p = sub.add_parser(
-        "train",
-        help="train PaCo (or a variant) on Meta-World",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description=(
-            "Train a multi-task SAC agent with compositional networks on Meta-World v3.\n"
-            "Settings apply in this order: --preset, --config FILE.toml, --set key=value, "
-            "then the flags below."
-        ),
-        epilog=(
-            f"presets: {', '.join(PRESETS)} (default: paper = Tables 7 and 8, MT10-rand, with\n"
-            "  the official code's settings where the appendix gives none; see README)\n"
-            "  quick: reach, handle-press, window-close; about 17 minutes on a 2-core CPU\n"
-            "  quick-official: quick with the official code's settings, as paper has them\n"
-            "  transfer: reach, door-open, drawer-open (fixed goals), the base of the paper's\n"
-            "    transfer experiment; 1.8M steps\n"
-            "  smoke: a few hundred steps, for tests\n"
-            "  quick and smoke keep paco's earlier values of the keys in README's table of\n"
-            "  the official settings (Presets)\n\n"
-            f"config keys for --set and --config (name, type, default in the paper preset):\n{rows}"
-        ),
-    )
-    add_train_options(p)
-
-
-def add_train_options(p: argparse._ActionsContainer, *,
-                      skip: Collection[str] = ()) -> list[argparse.Action]:
-    """Add ``paco train``'s options to ``p``, all but the dests in ``skip``; return them.
-
-    ``paco sweep`` adds them to its own parser and passes them on to every trial.
-    """
-    added: list[argparse.Action] = []
-
-    def add(*flags: str, **kwargs: Any) -> None:
-        if flags[0].lstrip("-").replace("-", "_") not in skip:
-            added.append(p.add_argument(*flags, **kwargs))
-
-    add("--preset", help="named configuration (default: paper)")
-    add("--config", type=Path, help="TOML file with [env] and [agent] tables")
-    add("--set", action="append", default=[], metavar="KEY=VALUE",
-        help="override one config key, e.g. --set agent.num_groups=3 (repeatable)")
-    add("--benchmark", choices=["mt10", "mt50"])
-    add("--tasks", help="comma-separated Meta-World tasks (instead of --benchmark)")
-    add("--goals", choices=["random", "fixed"])
-    add("--variant", choices=["paco", "maskout", "vanilla", "mtsac"])
-    add("--steps", type=count, help="total env steps over all tasks")
-    add("--seed", type=count)
-    add("--device", help="auto, cpu or cuda")
-    add("--episode-length", type=count)
-    add("--eval-every", type=count, help="env steps between evaluations")
-    add("--eval-episodes", type=count, help="evaluation episodes per task")
-    add("--save-buffer", action="store_true",
-        help="store the replay buffer in checkpoints (exact resume, larger files)")
-    add("--log-every", type=count, help="env steps between points of the training curves")
-    add("--no-tensorboard", action="store_true",
-        help="write no TensorBoard event files (RUN/tb/, on by default)")
-    add("--wandb", action="store_true",
-        help="log the training curves to Weights & Biases too (pip install -e '.[wandb]'; "
-             "WANDB_MODE=offline works without network)")
-    add("--wandb-project", help="W&B project (default: paco)")
-    add("--wandb-group", help="W&B run group (paco sweep: the sweep's name)")
-    add("--run-dir", type=Path, help="run folder (default: checkpoints/<run name>)")
-    add("--resume", type=Path, metavar="RUN_DIR", help="continue a stopped run")
-    add("--overwrite", action="store_true", help="replace an existing --run-dir")
-    add("--inject-fault", metavar="TASK@STEP:SCALE",
-        help="multiply TASK's critic loss by SCALE from env step STEP on (stability tests)")
-    add("--no-progress", action="store_true", help="hide the progress bar")
-    return added
-
-
-def _eval_parser(sub: argparse._SubParsersAction) -> None:
-    from paco.config import BEST_EVAL_SEED, EVAL_SEED
-
-    p = sub.add_parser("eval", help="evaluate a checkpoint: per-task success table")
-    p.add_argument("--checkpoint", type=Path,
-                   help="checkpoint file or run folder (default: newest under checkpoints/)")
-    p.add_argument("--best", action="store_true",
-                   help="the run folder's best checkpoint (checkpoints/best.ckpt), not its newest")
-    p.add_argument("--episodes", type=count, help="episodes per task (default: the run's)")
-    p.add_argument("--seed", type=count,
-                   help=f"evaluation seed (default: {EVAL_SEED}); a best checkpoint is "
-                        f"evaluated on goal draws seeded anew from it (default: {BEST_EVAL_SEED})")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="paco", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"paco {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    _train_parser(sub)
-    _eval_parser(sub)
-    for name, (module, help_text) in EXTERNAL_COMMANDS.items():
+    for name, (module, help_text) in COMMANDS.items():
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as e:
@@ -149,196 +53,11 @@ def _version() -> str:
     return __version__
 
 
-DEFAULT_PRESET = "paper"
-
-
-def train_config_from_args(args: argparse.Namespace, base=None):
-    """The `TrainConfig` that a ``paco train`` command line describes: its options applied to
-    ``base``, or to ``--preset`` (default paper) when there is none."""
-    from paco import config as C
-
-    cfg = base if base is not None else C.preset(args.preset or DEFAULT_PRESET)
-    if args.config:
-        cfg = C.apply_overrides(cfg, C.load_toml(args.config))
-    cfg = C.apply_overrides(cfg, C.parse_set(args.set))
-    flags = {
-        "env.benchmark": args.benchmark,
-        "env.goals": args.goals,
-        "agent.variant": args.variant,
-        "total_steps": args.steps,
-        "seed": args.seed,
-        "device": args.device,
-        "env.episode_length": args.episode_length,
-        "eval_every": args.eval_every,
-        "eval_episodes": args.eval_episodes,
-        "log.every": args.log_every,
-        "log.wandb_project": args.wandb_project,
-        "log.wandb_group": args.wandb_group,
-    }
-    if args.save_buffer:
-        flags["save_buffer"] = True
-    if args.no_tensorboard:
-        flags["log.tensorboard"] = False
-    if args.wandb:
-        flags["log.wandb"] = True
-    if args.tasks is not None:
-        flags["env.tasks"] = [t for t in args.tasks.split(",") if t.strip()]
-        if not flags["env.tasks"]:
-            raise PacoError("--tasks needs at least one task name")
-    elif args.benchmark:
-        flags["env.tasks"] = []
-    cfg = C.apply_overrides(cfg, {k: v for k, v in flags.items() if v is not None})
-    cfg = C.validate(cfg)
-    from paco.envs import task_list
-
-    resolved = task_list(cfg.env)  # resolves aliases once, with the notice
-    if cfg.env.tasks:
-        cfg = C.apply_overrides(cfg, {"env.tasks": list(resolved)})
-    return cfg
-
-
-def parse_fault(text: str | None, tasks: list[str]):
-    if text is None:
-        return None
-    from paco.envs import resolve_task
-    from paco.train import FaultInjection
-
-    try:
-        task, rest = text.split("@")
-        step, scale = rest.split(":")
-        fault = FaultInjection(resolve_task(task), count(step), float(scale))
-    except ValueError:
-        raise PacoError(f"--inject-fault expects TASK@STEP:SCALE, got {text!r}") from None
-    if not 0 < fault.scale <= 1e38 or fault.at_step < 0:
-        raise PacoError("--inject-fault needs STEP >= 0 and 0 < SCALE <= 1e38")
-    if fault.task not in tasks:
-        raise PacoError(f"--inject-fault task {fault.task} is not one of the run's tasks")
-    return fault
-
-
-def resumed_config(args: argparse.Namespace, saved):
-    """The saved config of a run to resume, with ``--steps`` and the logging options if given.
-
-    A resumed run keeps its config, so other options must describe the same run (``paco
-    sweep`` repeats a trial's options when it resumes it); one that changes it is an error.
-    What is logged (``log.*``: --log-every, --no-tensorboard, --wandb...) changes no result,
-    so it may change.
-    """
-    from dataclasses import replace
-
-    from paco.config import flatten, to_dict, validate
-
-    asked = train_config_from_args(args, base=None if args.preset else saved)
-    old, new = flatten(to_dict(saved)), flatten(to_dict(asked))
-    changed = [f"{k} (the run has {old.get(k)!r})" for k in new
-               if new[k] != old.get(k) and not k.startswith("log.")
-               and not (k == "total_steps" and args.steps is not None)]
-    if changed:
-        raise PacoError("a resumed run keeps its config, and the options given change "
-                        f"{', '.join(changed)}; drop them (only --steps may change its length)")
-    steps = saved.total_steps if args.steps is None else args.steps
-    return validate(replace(saved, total_steps=steps, log=asked.log))
-
-
-def run_train(args: argparse.Namespace) -> int:
-    from paco.checkpoint import DEFAULT_ROOT
-    from paco.envs import task_list
-    from paco.evaluate import format_table
-    from paco.run_folder import read_run_config
-    from paco.train import train
-
-    if args.resume:
-        run_dir = args.resume
-        if args.run_dir is not None and args.run_dir.resolve() != run_dir.resolve():
-            raise PacoError("--resume RUN_DIR names the run folder; drop --run-dir")
-        cfg = resumed_config(args, read_run_config(run_dir))
-    else:
-        cfg = train_config_from_args(args)
-        run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset or DEFAULT_PRESET, cfg)
-    tasks = list(task_list(cfg.env))
-    fault = parse_fault(args.inject_fault, tasks)
-    result = train(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,
-                   progress=not args.no_progress, fault=fault)
-    if result.stopped_by_signal is not None:
-        print(f"stopped at {result.env_steps} env steps; continue with "
-              f"`paco train --resume {run_dir}`", file=sys.stderr)
-        return 128 + result.stopped_by_signal
-    print(f"\nfinal evaluation after {result.env_steps} env steps "
-          f"({result.wall_time / 60:.1f} min):")
-    print(format_table(result.tasks, result.success))
-    print(f"\nrun folder: {run_dir}")
-    return 0
-
-
-def _run_name(preset: str, cfg) -> str:
-    what = cfg.env.benchmark if not cfg.env.tasks else f"{len(cfg.env.tasks)}tasks"
-    if len(cfg.env.tasks) == 1:
-        what = cfg.env.tasks[0]
-    from paco.config import variant_name
-
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return f"{preset}-{variant_name(cfg.agent)}-{what}-{cfg.env.goals}-s{cfg.seed}-{stamp}"
-
-
-def run_eval(args: argparse.Namespace) -> int:
-    from paco.checkpoint import latest_run
-    from paco.config import BEST_EVAL_SEED, EVAL_SEED
-    from paco.envs import make_vector_env, reseed_goal_draws
-    from paco.evaluate import evaluate, format_table
-    from paco.policy import load
-
-    path = args.checkpoint or latest_run()
-    if args.episodes is not None and args.episodes < 1:
-        raise PacoError("--episodes must be >= 1")
-    if args.seed is not None and args.seed < 0:
-        raise PacoError("--seed must be >= 0")
-    policy = load(path, best=args.best)
-    cfg = policy.config
-    episodes = args.episodes or cfg.eval_episodes
-    chosen = policy.selection
-    seed = args.seed if args.seed is not None else BEST_EVAL_SEED if chosen else EVAL_SEED
-    envs = make_vector_env(policy.tasks, cfg.env, cfg.seed)
-    if chosen:  # its score was measured on training's draws: report it on others
-        reseed_goal_draws(envs, seed, cfg.seed)
-    success = evaluate(policy.agent.eval_actions, envs, episodes, seed)
-    envs.close()
-    if chosen:
-        print(_best_note(chosen, cfg.env.goals, seed), file=sys.stderr if args.json else sys.stdout)
-    if args.json:
-        print(json.dumps({
-            "checkpoint": str(policy.path),
-            "episodes": episodes,
-            "seed": seed,
-            **({"chosen_on": chosen} if chosen else {}),
-            "success": dict(zip(policy.tasks, map(float, success), strict=True)),
-            "mean_success": float(success.mean()),
-        }, indent=2))
-    else:
-        print(f"checkpoint: {policy.path}  ({episodes} episodes per task)")
-        print(format_table(policy.tasks, success))
-    return 0
-
-
-def _best_note(chosen: dict[str, Any], goals: str, seed: int) -> str:
-    """The line saying which best checkpoint this is, and on which episodes it is measured."""
-    head = (f"best checkpoint: the one at {chosen['env_steps']} env steps, chosen on its mean "
-            f"success {chosen['mean_success']:.2f} in training's evaluation")
-    if goals == "fixed":  # every episode repeats the task's one goal: none can be fresh
-        return (f"{head}; with fixed goals every episode repeats its task's goal, so the success "
-                "below is on the episodes it was chosen on and is biased upward")
-    return (f"{head}; the success below is on fresh episodes: new draws of the tasks' goals, "
-            f"seeded {seed}")
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        if args.command == "train":
-            return run_train(args)
-        if args.command == "eval":
-            return run_eval(args)
-        module = importlib.import_module(EXTERNAL_COMMANDS[args.command][0])
+        module = importlib.import_module(COMMANDS[args.command][0])
         return int(module.run(args) or 0)
     except PacoError as e:
         print(f"paco {args.command}: error: {e}", file=sys.stderr)

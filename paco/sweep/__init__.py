@@ -23,8 +23,9 @@ PER_TRIAL = {"variant", "seed", "run_dir", "resume", "overwrite", "no_progress"}
 
 
 def _train_parser() -> argparse.ArgumentParser:
-    """The ``paco train`` parser, built by paco.cli's own definition."""
-    from paco.cli import _Parser, add_train_options
+    """The ``paco train`` parser, built by paco.train_command's own definition."""
+    from paco.cli import _Parser
+    from paco.train_command import add_train_options
 
     parser = _Parser(prog="paco train")
     add_train_options(parser)
@@ -75,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default: 2)")
     e.add_argument("--no-progress", action="store_true", help="hide the overall progress bar")
     t = parser.add_argument_group("paco train options, passed to every trial")
-    from paco.cli import add_train_options
+    from paco.train_command import add_train_options
 
     parser.set_defaults(train_actions=add_train_options(t, skip=PER_TRIAL))
 

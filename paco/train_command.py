@@ -1,0 +1,220 @@
+"""``paco train``: the command line (its options, the config they describe, the run they
+start or resume). Heavy imports wait until `run`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import textwrap
+import time
+from collections.abc import Collection
+from pathlib import Path
+from typing import Any
+
+from paco.counts import count
+from paco.errors import PacoError
+
+DEFAULT_PRESET = "paper"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``paco train``'s description, its epilog (the presets and every config key) and its
+    options."""
+    from paco.config import PRESETS, field_docs
+
+    rows = "\n".join(
+        f"  {name:<32} {tp:<12} {default}"
+        + "".join(f"\n      {line}" for line in textwrap.wrap(doc, 82))
+        for name, tp, default, doc in field_docs())
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.description = (
+        "Train a multi-task SAC agent with compositional networks on Meta-World v3.\n"
+        "Settings apply in this order: --preset, --config FILE.toml, --set key=value, "
+        "then the flags below."
+    )
+    p.epilog = (
+        f"presets: {', '.join(PRESETS)} (default: paper = Tables 7 and 8, MT10-rand, with\n"
+        "  the official code's settings where the appendix gives none; see README)\n"
+        "  quick: reach, handle-press, window-close; about 17 minutes on a 2-core CPU\n"
+        "  quick-official: quick with the official code's settings, as paper has them\n"
+        "  transfer: reach, door-open, drawer-open (fixed goals), the base of the paper's\n"
+        "    transfer experiment; 1.8M steps\n"
+        "  smoke: a few hundred steps, for tests\n"
+        "  quick and smoke keep paco's earlier values of the keys in README's table of\n"
+        "  the official settings (Presets)\n\n"
+        f"config keys for --set and --config (name, type, default in the paper preset):\n{rows}"
+    )
+    add_train_options(p)
+
+
+def add_train_options(p: argparse._ActionsContainer, *,
+                      skip: Collection[str] = ()) -> list[argparse.Action]:
+    """Add ``paco train``'s options to ``p``, all but the dests in ``skip``; return them.
+
+    ``paco sweep`` adds them to its own parser and passes them on to every trial.
+    """
+    added: list[argparse.Action] = []
+
+    def add(*flags: str, **kwargs: Any) -> None:
+        if flags[0].lstrip("-").replace("-", "_") not in skip:
+            added.append(p.add_argument(*flags, **kwargs))
+
+    add("--preset", help="named configuration (default: paper)")
+    add("--config", type=Path, help="TOML file with [env] and [agent] tables")
+    add("--set", action="append", default=[], metavar="KEY=VALUE",
+        help="override one config key, e.g. --set agent.num_groups=3 (repeatable)")
+    add("--benchmark", choices=["mt10", "mt50"])
+    add("--tasks", help="comma-separated Meta-World tasks (instead of --benchmark)")
+    add("--goals", choices=["random", "fixed"])
+    add("--variant", choices=["paco", "maskout", "vanilla", "mtsac"])
+    add("--steps", type=count, help="total env steps over all tasks")
+    add("--seed", type=count)
+    add("--device", help="auto, cpu or cuda")
+    add("--episode-length", type=count)
+    add("--eval-every", type=count, help="env steps between evaluations")
+    add("--eval-episodes", type=count, help="evaluation episodes per task")
+    add("--save-buffer", action="store_true",
+        help="store the replay buffer in checkpoints (exact resume, larger files)")
+    add("--log-every", type=count, help="env steps between points of the training curves")
+    add("--no-tensorboard", action="store_true",
+        help="write no TensorBoard event files (RUN/tb/, on by default)")
+    add("--wandb", action="store_true",
+        help="log the training curves to Weights & Biases too (pip install -e '.[wandb]'; "
+             "WANDB_MODE=offline works without network)")
+    add("--wandb-project", help="W&B project (default: paco)")
+    add("--wandb-group", help="W&B run group (paco sweep: the sweep's name)")
+    add("--run-dir", type=Path, help="run folder (default: checkpoints/<run name>)")
+    add("--resume", type=Path, metavar="RUN_DIR", help="continue a stopped run")
+    add("--overwrite", action="store_true", help="replace an existing --run-dir")
+    add("--inject-fault", metavar="TASK@STEP:SCALE",
+        help="multiply TASK's critic loss by SCALE from env step STEP on (stability tests)")
+    add("--no-progress", action="store_true", help="hide the progress bar")
+    return added
+
+
+def train_config_from_args(args: argparse.Namespace, base=None):
+    """The `TrainConfig` that a ``paco train`` command line describes: its options applied to
+    ``base``, or to ``--preset`` (default paper) when there is none."""
+    from paco import config as C
+
+    cfg = base if base is not None else C.preset(args.preset or DEFAULT_PRESET)
+    if args.config:
+        cfg = C.apply_overrides(cfg, C.load_toml(args.config))
+    cfg = C.apply_overrides(cfg, C.parse_set(args.set))
+    flags = {
+        "env.benchmark": args.benchmark,
+        "env.goals": args.goals,
+        "agent.variant": args.variant,
+        "total_steps": args.steps,
+        "seed": args.seed,
+        "device": args.device,
+        "env.episode_length": args.episode_length,
+        "eval_every": args.eval_every,
+        "eval_episodes": args.eval_episodes,
+        "log.every": args.log_every,
+        "log.wandb_project": args.wandb_project,
+        "log.wandb_group": args.wandb_group,
+    }
+    if args.save_buffer:
+        flags["save_buffer"] = True
+    if args.no_tensorboard:
+        flags["log.tensorboard"] = False
+    if args.wandb:
+        flags["log.wandb"] = True
+    if args.tasks is not None:
+        flags["env.tasks"] = [t for t in args.tasks.split(",") if t.strip()]
+        if not flags["env.tasks"]:
+            raise PacoError("--tasks needs at least one task name")
+    elif args.benchmark:
+        flags["env.tasks"] = []
+    cfg = C.apply_overrides(cfg, {k: v for k, v in flags.items() if v is not None})
+    cfg = C.validate(cfg)
+    from paco.envs import task_list
+
+    resolved = task_list(cfg.env)  # resolves aliases once, with the notice
+    if cfg.env.tasks:
+        cfg = C.apply_overrides(cfg, {"env.tasks": list(resolved)})
+    return cfg
+
+
+def parse_fault(text: str | None, tasks: list[str]):
+    if text is None:
+        return None
+    from paco.envs import resolve_task
+    from paco.train import FaultInjection
+
+    try:
+        task, rest = text.split("@")
+        step, scale = rest.split(":")
+        fault = FaultInjection(resolve_task(task), count(step), float(scale))
+    except ValueError:
+        raise PacoError(f"--inject-fault expects TASK@STEP:SCALE, got {text!r}") from None
+    if not 0 < fault.scale <= 1e38 or fault.at_step < 0:
+        raise PacoError("--inject-fault needs STEP >= 0 and 0 < SCALE <= 1e38")
+    if fault.task not in tasks:
+        raise PacoError(f"--inject-fault task {fault.task} is not one of the run's tasks")
+    return fault
+
+
+def resumed_config(args: argparse.Namespace, saved):
+    """The saved config of a run to resume, with ``--steps`` and the logging options if given.
+
+    A resumed run keeps its config, so other options must describe the same run (``paco
+    sweep`` repeats a trial's options when it resumes it); one that changes it is an error.
+    What is logged (``log.*``: --log-every, --no-tensorboard, --wandb...) changes no result,
+    so it may change.
+    """
+    from dataclasses import replace
+
+    from paco.config import flatten, to_dict, validate
+
+    asked = train_config_from_args(args, base=None if args.preset else saved)
+    old, new = flatten(to_dict(saved)), flatten(to_dict(asked))
+    changed = [f"{k} (the run has {old.get(k)!r})" for k in new
+               if new[k] != old.get(k) and not k.startswith("log.")
+               and not (k == "total_steps" and args.steps is not None)]
+    if changed:
+        raise PacoError("a resumed run keeps its config, and the options given change "
+                        f"{', '.join(changed)}; drop them (only --steps may change its length)")
+    steps = saved.total_steps if args.steps is None else args.steps
+    return validate(replace(saved, total_steps=steps, log=asked.log))
+
+
+def run(args: argparse.Namespace) -> int:
+    from paco.checkpoint import DEFAULT_ROOT
+    from paco.envs import task_list
+    from paco.evaluate import format_table
+    from paco.run_folder import read_run_config
+    from paco.train import train
+
+    if args.resume:
+        run_dir = args.resume
+        if args.run_dir is not None and args.run_dir.resolve() != run_dir.resolve():
+            raise PacoError("--resume RUN_DIR names the run folder; drop --run-dir")
+        cfg = resumed_config(args, read_run_config(run_dir))
+    else:
+        cfg = train_config_from_args(args)
+        run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset or DEFAULT_PRESET, cfg)
+    tasks = list(task_list(cfg.env))
+    fault = parse_fault(args.inject_fault, tasks)
+    result = train(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,
+                   progress=not args.no_progress, fault=fault)
+    if result.stopped_by_signal is not None:
+        print(f"stopped at {result.env_steps} env steps; continue with "
+              f"`paco train --resume {run_dir}`", file=sys.stderr)
+        return 128 + result.stopped_by_signal
+    print(f"\nfinal evaluation after {result.env_steps} env steps "
+          f"({result.wall_time / 60:.1f} min):")
+    print(format_table(result.tasks, result.success))
+    print(f"\nrun folder: {run_dir}")
+    return 0
+
+
+def _run_name(preset: str, cfg) -> str:
+    what = cfg.env.benchmark if not cfg.env.tasks else f"{len(cfg.env.tasks)}tasks"
+    if len(cfg.env.tasks) == 1:
+        what = cfg.env.tasks[0]
+    from paco.config import variant_name
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return f"{preset}-{variant_name(cfg.agent)}-{what}-{cfg.env.goals}-s{cfg.seed}-{stamp}"
