@@ -209,6 +209,8 @@ class _Trainer:
         self.stopped_by_signal: int | None = None
 
     def run(self, ckpt: dict[str, Any] | None, resume: bool) -> RunResult:
+        """Start (or resume from ``ckpt``), then step until the run's last env step or a
+        signal; a signal writes a checkpoint before the run stops."""
         self.start(ckpt, resume)
         with _StopFlag() as stop, one_blas_thread(), self.logger:
             while self.vstep < self.total_vsteps and stop.signum is None:
@@ -265,6 +267,7 @@ class _Trainer:
         print(f"resuming {self.run_dir} at {self.env_steps} env steps", file=sys.stderr)
 
     def _open_logger(self, resume: bool) -> RunLogger:
+        """Write config.json, then open the run's logger (TensorBoard, W&B)."""
         record = write_run_config(self.run_dir, self.config, self.tasks, self.device)
         try:
             return run_logger(self.run_dir, self.config.log, record,
@@ -275,6 +278,8 @@ class _Trainer:
             raise
 
     def _open_envs(self, ckpt: dict[str, Any] | None) -> None:
+        """The training and evaluation envs, the step counts, and the first observations
+        (a resume on an episode boundary redoes the reset it saved)."""
         config, num_tasks = self.config, self.num_tasks
         self.envs = make_vector_env(self.tasks, config.env, config.seed)
         self.eval_envs = make_vector_env(self.tasks, config.env, config.seed)
@@ -368,6 +373,7 @@ class _Trainer:
             or self.vstep == self.total_vsteps)
 
     def log_curves(self) -> None:
+        """One point of the training curves (timed as ``log``)."""
         self.clock.mark("other")
         self.curves.point(self.env_steps, *self.log_interval.take(self.env_steps))
         self.clock.mark("log")
@@ -379,6 +385,7 @@ class _Trainer:
                 or self.vstep == self.total_vsteps)
 
     def evaluate_and_checkpoint(self) -> None:
+        """Evaluate, then checkpoint on the evaluation's score (timed as ``eval``)."""
         self.clock.mark("other")
         rollouts, row = self.evaluate()
         self.checkpoint(row["mean_success"])  # as metrics.csv has it, rounded
@@ -428,6 +435,7 @@ class _Trainer:
         self.stopped_by_signal = signum
 
     def finish(self) -> RunResult:
+        """Close the progress bar and the envs; hand over the timings and the result."""
         self.bar.close()
         self.envs.close()
         self.eval_envs.close()
