@@ -11,9 +11,6 @@ import sys
 
 from paco.errors import PacoError
 
-# paco/sweep/driver.py imports these from here; they live in paco.train_command.
-from paco.train_command import parse_fault, train_config_from_args  # noqa: F401
-
 # Each subcommand lives in its own module, which defines add_arguments(parser) (cheap, no
 # heavy imports) and run(args) -> int.
 COMMANDS = {

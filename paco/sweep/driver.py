@@ -123,8 +123,8 @@ def new_sweep(out: Path, given: list[str], recipe: str | None, scale: float | No
 
 def _resolve(parser: argparse.ArgumentParser, argv: list[str]) -> tuple[TrainConfig, list[str]]:
     """The config and task list that ``paco train ARGV`` would run, or its one-line error."""
-    from paco.cli import parse_fault, train_config_from_args
     from paco.envs import task_list
+    from paco.train_command import parse_fault, train_config_from_args
 
     ns = parser.parse_args(argv)
     cfg = train_config_from_args(ns)
