@@ -1,9 +1,10 @@
 """Success rates over seeds (Table 6 style), with the paper's numbers beside matching rows.
 
 A table holds runs of one setting (task set and goal setting) only; runs of several settings
-give one table each. Rows are methods (``agent.variant`` and K); columns are any
-``--at-steps`` and then the final evaluation. Cells are percent, mean ± the *sample* standard
-deviation (ddof = 1) over seeds, since the seeds are a sample of all seeds one could run.
+give one table each. Rows are methods (``--variant`` and K); columns are any ``--at-steps``,
+the final evaluation, and each run's best evaluation. Cells are percent, mean ± the *sample*
+standard deviation (ddof = 1) over seeds, since the seeds are a sample of all seeds one
+could run.
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ from paco.errors import PacoError
 
 STD_KIND = "sample standard deviation (ddof=1)"
 FINAL = "final"
+BEST = "best"
+"""The step column of each run's best evaluation (the highest mean success, the first of
+equals), as `paco train` keeps it in ``checkpoints/best.ckpt``."""
 LATEX_PREAMBLE = "% needs \\usepackage{booktabs}"
 _IGNORED_KEYS = {"seed", "device", "save_buffer", "env.vector_strategy"}
 
@@ -40,8 +44,9 @@ def parse_steps(text: str | None) -> list[int]:
     return sorted(set(steps))
 
 
-def success_at(run: Run, step: int | None) -> tuple[float, int] | None:
-    """(mean success in %, env steps) of the evaluation nearest ``step`` (None: the last one).
+def success_at(run: Run, step: int | str | None) -> tuple[float, int] | None:
+    """(mean success in %, env steps) of the evaluation nearest ``step`` (None: the last one;
+    `BEST`: the best one).
 
     A run has no value at ``step`` if it stopped before it, or if its nearest evaluation is
     more than half an evaluation interval (``eval_every / 2``) away.
@@ -49,6 +54,8 @@ def success_at(run: Run, step: int | None) -> tuple[float, int] | None:
     m = run.metrics
     if step is None:
         row = m.iloc[-1]
+    elif step == BEST:
+        row = m.loc[m["mean_success"].idxmax()]
     else:
         row = m.loc[(m["env_steps"] - step).abs().idxmin()]
         off = abs(int(row["env_steps"]) - step)
@@ -79,6 +86,8 @@ def paper_row(paper: pd.DataFrame, setting: Setting, method: str, step: int | No
     rows = paper[(paper["benchmark"] == setting.benchmark)
                  & (paper["goal_setting"] == setting.goals)
                  & ((paper["method"] == method) | paper["method"].str.startswith(f"{method} ("))]
+    if step == BEST:
+        return None  # the paper reports final numbers only
     if step is None:
         timed = rows.dropna(subset=["total_env_steps"])
         rows = timed.nlargest(1, "total_env_steps") if len(timed) else rows
@@ -94,7 +103,7 @@ def summarise(runs: list[Run], at_steps: list[int]) -> pd.DataFrame:
     for setting, group in group_runs(runs).items():
         for (method, k), members in method_rows(group).items():
             _note_differences(setting, method, members)
-            for step in [*at_steps, None]:
+            for step in [*at_steps, None, BEST]:
                 found = [(r, v) for r in members if (v := success_at(r, step)) is not None]
                 values = np.array([v[0] for _, v in found])
                 used = [v[1] for _, v in found]
@@ -105,7 +114,7 @@ def summarise(runs: list[Run], at_steps: list[int]) -> pd.DataFrame:
                     "goals": setting.goals,
                     "method": method,
                     "num_groups": k,
-                    "step": FINAL if step is None else str(step),
+                    "step": FINAL if step is None else str(step),  # BEST is "best"
                     "n_seeds": len(values),
                     "seeds": " ".join(str(r.seed) for r, _ in found),
                     "success_mean": float(values.mean()) if len(values) else np.nan,
@@ -146,10 +155,10 @@ def _columns(df: pd.DataFrame) -> list[tuple[str, str]]:
     out = []
     for step in dict.fromkeys(df["step"]):
         part = df[df["step"] == step]
-        if step == FINAL:
+        if step in (FINAL, BEST):
             lo, hi = part["env_steps_min"].min(), part["env_steps_max"].max()
             span = format_steps(lo) if lo == hi else f"{format_steps(lo)}–{format_steps(hi)}"
-            out.append((step, f"final ({span})"))
+            out.append((step, f"final ({span})" if step == FINAL else f"best (at {span})"))
         else:  # the nearest evaluation stands in for the asked step; say so when it differs
             lo, hi = part["env_steps_min"].min(), part["env_steps_max"].max()
             label = format_steps(int(step))
@@ -168,8 +177,9 @@ def grid(df: pd.DataFrame) -> tuple[list[str], list[list[str]], list[str]]:
     columns = _columns(df)
     with_paper = bool(df["paper_mean"].notna().any())
     header = ["Method", "K", "Seeds"]
-    for _, label in columns:
-        header += [label, f"paper {label.split(' ')[0]}"] if with_paper else [label]
+    for step, label in columns:
+        paper_column = with_paper and step != BEST
+        header += [label, f"paper {label.split(' ')[0]}"] if paper_column else [label]
     body = []
     notes = [] if with_paper else ["The paper reports no numbers for this setting."]
     for (method, k), part in df.groupby(["method", "num_groups"], sort=False, dropna=False):
@@ -180,7 +190,7 @@ def grid(df: pd.DataFrame) -> tuple[list[str], list[list[str]], list[str]]:
             fewer = 0 < r["n_seeds"] < seeds  # some seeds stopped before this step
             row.append(cell(r["success_mean"], r["success_std"])
                        + (f" (n={r['n_seeds']})" if fewer else ""))
-            if with_paper:
+            if with_paper and step != BEST:
                 row.append(cell(r["paper_mean"], r["paper_std"]))
             if step == FINAL and not pd.isna(r["paper_table"]):
                 at = r["paper_env_steps"]
@@ -197,7 +207,8 @@ def caption(df: pd.DataFrame) -> str:
     return (f"Success rate (%) of {runs} run{'s' if runs != 1 else ''}: mean ± {STD_KIND} "
             "over seeds; a value without ± comes from one seed, and (n=N) marks a value over "
             "fewer seeds than its row's. A step column uses each run's nearest evaluation "
-            "(shown in brackets when it is not the step itself). 'paper': the PaCo paper's "
+            "(shown in brackets when it is not the step itself); 'best' is each run's best "
+            "evaluation (brackets: where the runs had it). 'paper': the PaCo paper's "
             "numbers as published (Meta-World V2, 10 seeds).")
 
 

@@ -84,6 +84,23 @@ def test_mean_and_sample_std_are_exact(sweep, capsys):
     assert "sample standard deviation (ddof=1)" in latex
 
 
+def test_best_column_is_each_runs_best_evaluation_over_seeds(sweep, capsys):
+    rc, _, _ = analyze(capsys, "--tables", "--runs", str(sweep))
+    assert rc == 0
+    df = pd.read_csv(sweep / "analysis" / "success_table.csv", dtype={"step": str})
+    for method, runs in (("PaCo", PACO), ("Multi-Task SAC", MTSAC)):
+        best = pct([max(v) for v in runs.values()])
+        row = df[(df["method"] == method) & (df["step"] == "best")].iloc[0]
+        assert row["success_mean"] == pytest.approx(statistics.mean(best), rel=1e-12)
+        assert row["success_std_sample"] == pytest.approx(statistics.stdev(best), rel=1e-12)
+        assert np.isnan(row["paper_mean"])  # the paper reports no best-evaluation numbers
+    markdown = (sweep / "analysis" / "success_table.md").read_text()
+    # PaCo's seeds peak at 50 (2M), 60 (2M) and 90 (1M): 66.7 ± 20.8; no paper column beside it
+    assert "| final (2M) | paper final | best (at 1M–2M) |" in markdown
+    assert "| PaCo | 5 | 3 | 65.0 ± 18.0 | 85.4 ± 4.5 | 66.7 ± 20.8 |" in markdown
+    assert "| Multi-Task SAC | – | 2 | 35.0 ± 7.1 | 62.9 ± 8.0 | 35.0 ± 7.1 |" in markdown
+
+
 def test_steps_without_a_near_evaluation_leave_the_run_out(sweep, capsys):
     write_run(sweep / "paco-short", "paco", 7, {500_000: 1.0})
     rc, _, _ = analyze(capsys, "--tables", "--runs", str(sweep), "--at-steps",
