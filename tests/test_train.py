@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -46,6 +47,17 @@ def test_smoke_run_writes_a_complete_run_folder(smoke_run):
     assert ckpt["env_steps"] == 400 and ckpt["tasks"] == ["reach-v3", "push-v3"]
     assert {"agent", "optimizers", "rng", "config", "versions", "updates"} <= set(ckpt)
     assert set(ckpt["optimizers"]) == {"actor", "critic", "alpha", "composition"}
+
+
+def test_a_run_records_the_git_commit_it_was_made_with(smoke_run):
+    root = Path(paco.__file__).resolve().parents[1]
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                          text=True)
+    recorded = json.loads((smoke_run.run_dir / "config.json").read_text())["versions"]
+    if head.returncode != 0:  # not a git checkout: nothing to record
+        assert recorded["paco_commit"] == "unknown"
+    else:
+        assert recorded["paco_commit"].removesuffix("+dirty") == head.stdout.strip()
 
 
 def test_load_reproduces_the_trained_policy(smoke_run, capsys):
