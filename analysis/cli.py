@@ -41,8 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.epilog = (
         "inputs:\n"
-        "  checkpoint views (--pca, --heatmap, --video) use --checkpoint, default the newest\n"
-        "  run under checkpoints/, and each run's newest checkpoint (its best.ckpt with --best);\n"
+        "  checkpoint views (--pca, --heatmap, --video) use --checkpoint, default your newest\n"
+        "  run under checkpoints/ (else the shipped transfer base), and each run's newest\n"
+        "  checkpoint (its best.ckpt with --best);\n"
         "  run views (--tables, --curves) use --runs, default the run folders of those\n"
         "  checkpoints, and read metrics.csv, so --best does not change them.\n"
         "output folders (without --out):\n"
@@ -87,7 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="every view its inputs allow; the others are skipped with a note")
     inputs = parser.add_argument_group("inputs and outputs")
     inputs.add_argument("--checkpoint", type=Path, action="append", default=[], metavar="PATH",
-                        help="checkpoint file or run folder (its newest checkpoint); repeatable")
+                        help="checkpoint file, run folder (its newest checkpoint) or shipped base "
+                             "(transfer, quick); repeatable")
     inputs.add_argument("--best", action="store_true",
                         help="checkpoint views draw each run folder's best checkpoint "
                              "(checkpoints/best.ckpt), not its newest")

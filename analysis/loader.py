@@ -21,7 +21,7 @@ from paco.checkpoint import (
     CONFIG_FILE,
     EXTENSION_FILE,
     METRICS_FILE,
-    latest_run,
+    default_checkpoint,
     resolve_checkpoint,
     run_dir_of,
 )
@@ -244,7 +244,7 @@ class Checkpoint:
 def load_checkpoints(paths: list[Path], best: bool = False) -> list[Checkpoint]:
     """Checkpoints from files or run folders; none given means the newest run's newest one
     (with ``best``, each run folder's best one)."""
-    files = [resolve_checkpoint(p, best) for p in paths or [latest_run()]]
+    files = [resolve_checkpoint(p, best) for p in paths or [default_checkpoint()]]
     return [Checkpoint(load(file)) for file in unique_paths(files)]
 
 

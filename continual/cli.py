@@ -28,7 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     what.add_argument("--sequence", choices=sorted(SEQUENCES),
                       help="a named task sequence: cw10 is Continual World's CW10 order")
     p.add_argument("--checkpoint", type=Path,
-                   help="checkpoint file or run folder (default: newest under checkpoints/)")
+                   help="checkpoint file, run folder, or shipped base (transfer, quick); default: your "
+                        "newest run under checkpoints/, else the shipped transfer base")
     p.add_argument("--best", action="store_true",
                    help="start from the run folder's best checkpoint (checkpoints/best.ckpt), "
                         "not its newest")
@@ -64,7 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from continual.extend import default_out, extend, load_base, new_task_list
     from continual.report import format_report, reference_curve
-    from paco.checkpoint import DEFAULT_ROOT, latest_run, resolve_checkpoint
+    from paco.checkpoint import DEFAULT_ROOT, default_checkpoint, resolve_checkpoint
     from paco.config import MAX_GROUPS
 
     opts = validate(ExtendOptions(
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes, seed=args.seed, progress=not args.no_progress,
         tensorboard=not args.no_tensorboard,
     ))
-    file = resolve_checkpoint(args.checkpoint or latest_run(), best=args.best)
+    file = resolve_checkpoint(args.checkpoint or default_checkpoint(), best=args.best)
     print(f"checkpoint: {file}", flush=True)
     base = load_base(file)
     if args.sequence:

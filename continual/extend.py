@@ -42,7 +42,7 @@ from paco.checkpoint import (
 from paco.config import EVAL_SEED, LogConfig, TrainConfig, from_dict, replay_capacity
 from paco.envs import make_vector_env, resolve_tasks, short_name
 from paco.errors import PacoError
-from paco.evaluate import evaluate
+from paco.evaluate import evaluate_planned, plan_episodes
 from paco.logger import RunLogger, run_logger
 from paco.policy import agent_from_checkpoint, load_checkpoint
 from paco.run_folder import checkpoint_payload, run_record, seed_everything
@@ -126,14 +126,15 @@ def success_table(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str],
     """Per-task success, as ``paco eval`` measures it (its default seed, EVAL_SEED), and the
     observations the policies visited, (T, steps, 39): the probe for the next stage's
     forgetting check."""
-    envs = make_vector_env(tasks, config.env, config.seed)
+    envs = make_vector_env(tasks, config.env, config.seed, planned=True)
     seen: list[np.ndarray] = []
 
     def policy(obs: np.ndarray) -> np.ndarray:
         seen.append(np.array(obs, dtype=np.float32))  # a copy: envs may reuse the array
         return agent.eval_actions(obs)
 
-    success = evaluate(policy, envs, episodes, EVAL_SEED)
+    plan = plan_episodes((EVAL_SEED,), episodes, config.env.goals, config.eval_init_noise)
+    success = evaluate_planned(policy, envs, plan).success
     envs.close()
     return success, torch.from_numpy(np.stack(seen, axis=1))
 
@@ -334,6 +335,8 @@ def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         "new_tasks": new_tasks,
         "options": asdict(opts),
         "eval_seed": EVAL_SEED,
+        "eval_distinct_episodes": plan_episodes((EVAL_SEED,), episodes, config.env.goals,
+                                                config.eval_init_noise).distinct,
         "stages": [],
         "forgetting_matrix": {"tasks": all_tasks, "stages": ["base"], "success": matrix_rows},
         "report": str(out / EXTENSION_FILE),
@@ -352,6 +355,7 @@ def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         after, next_probe = success_table(outcome.agent, new_config, tasks + [task], episodes)
         stage = _stage_record(task, outcome, opts, episodes, k_before, eval_steps)
         stage["success"] = float(after[-1])
+        stage["distinct_episodes"] = record["eval_distinct_episodes"]
         stage["old_tasks"] = _old_tasks_check(agent, outcome.agent, tasks, success, after, probe)
         if task in references and budget > 0:
             stage["forward_transfer"] = forward_transfer(_stage_curve(outcome),

@@ -117,7 +117,7 @@ def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
             lines.append(f"  growth SAC:   {_updates_line(g)}")
     lines += [
         f"  new task:     success {stage['success']:.2f} as `paco eval` measures it "
-        f"({stage['episodes']} episodes, not the ones the search scored)",
+        f"({stage['episodes']} episodes{_distinct(stage)}, not the ones the search scored)",
         f"  env steps:    {stage['steps']} learning + {stage['eval_steps']} in evaluations",
         f"  K:            {stage['k_before']} -> {stage['k_after']}",
         f"  forgetting:   max |Δaction| on the old tasks = {old['max_abs_action_diff']:g} "
@@ -130,6 +130,11 @@ def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
         lines.append(f"  forward transfer: {_pct(stage['forward_transfer'])}")
     lines.append(f"  wall time:    {stage['wall_time_s'] / 60:.1f} min")
     return "\n".join(lines)
+
+
+def _distinct(stage: dict[str, Any]) -> str:
+    """``, D distinct`` for a stage whose report says how many of its episodes differ."""
+    return f", {stage['distinct_episodes']} distinct" if "distinct_episodes" in stage else ""
 
 
 def format_report(record: dict[str, Any]) -> str:

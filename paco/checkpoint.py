@@ -14,6 +14,7 @@ import json
 import os
 import pickle
 import re
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,13 @@ CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
 EXTENSION_FILE = "extension.json"
 """The report `paco extend` writes in its run folder."""
+MANIFEST_FILE = "manifest.json"
+"""In a shipped base's folder: what made it and how it scores (see `paco.bases`)."""
+SHIPPED_ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
+"""Where the trained bases shipped with paco live: ``checkpoints/NAME/`` of paco's source tree,
+each a run folder with a `MANIFEST_FILE`."""
+DEFAULT_BASE = "transfer"
+"""The shipped base the commands use when the user has no run of their own."""
 BEST_CHECKPOINT = "best.ckpt"
 """In a run's ``checkpoints/``: the checkpoint with the best mean evaluation success so far.
 Its name is not ``step_*``, so it is never counted among the newest checkpoints."""
@@ -131,8 +139,11 @@ def best_checkpoint(run_dir: Path) -> Path:
 
 def resolve_checkpoint(path: str | Path, best: bool = False) -> Path:
     """A checkpoint file, or a run folder meaning its newest checkpoint (with ``best``, its
-    best one). Every command and ``paco.load`` resolve what they are given here."""
+    best one), or the short name of a shipped base (``transfer``). Every command and
+    ``paco.load`` resolve what they are given here."""
     path = Path(path)
+    if not path.exists() and shipped_base(str(path)) is not None:
+        path = shipped_base(str(path))
     if best:
         return _best_of(path)
     if path.is_dir():
@@ -187,12 +198,49 @@ def run_dir_of(file: Path) -> Path | None:
     return run if file.parent.name == "checkpoints" and (run / CONFIG_FILE).exists() else None
 
 
+def shipped_base(name: str) -> Path | None:
+    """The folder of the shipped base called ``name``, or None if paco ships none by that name."""
+    folder = SHIPPED_ROOT / name
+    plain = name and "/" not in name and name not in (".", "..")
+    return folder if plain and (folder / MANIFEST_FILE).is_file() else None
+
+
+def shipped_bases() -> list[str]:
+    """The names of the bases shipped with paco (none in an installed wheel)."""
+    return sorted(p.parent.name for p in SHIPPED_ROOT.glob(f"*/{MANIFEST_FILE}"))
+
+
+def is_shipped(run_dir: Path) -> bool:
+    """Whether a run folder is one of paco's shipped bases (it has a manifest)."""
+    return (Path(run_dir) / MANIFEST_FILE).is_file()
+
+
 def latest_run(root: Path = DEFAULT_ROOT) -> Path:
-    """The run folder under ``root`` whose newest checkpoint was written last."""
-    runs = [p.parent.parent for p in Path(root).glob(f"*/checkpoints/step_*{SUFFIX}")]
+    """The user's run folder under ``root`` whose newest checkpoint was written last (the
+    shipped bases are not the user's runs)."""
+    runs = {p.parent.parent for p in Path(root).glob(f"*/checkpoints/step_*{SUFFIX}")}
+    runs = {r for r in runs if not is_shipped(r)}
     if not runs:
         raise PacoError(f"no checkpoints under {root}/; train one with `paco train` or pass --checkpoint")
-    return max(set(runs), key=lambda r: run_checkpoints(r)[-1].stat().st_mtime)
+    return max(runs, key=lambda r: run_checkpoints(r)[-1].stat().st_mtime)
+
+
+def default_checkpoint(root: Path = DEFAULT_ROOT) -> Path:
+    """What a command uses when no ``--checkpoint`` is given: the user's newest run under
+    ``root`` (their own work comes first), else the shipped `DEFAULT_BASE`; one line on stderr
+    says which."""
+    try:
+        run = latest_run(root)
+    except PacoError:
+        base = shipped_base(DEFAULT_BASE)
+        if base is None:
+            raise
+        print(f"no run of your own under {root}/: using the shipped base {DEFAULT_BASE!r} "
+              f"({base}; see checkpoints/README.md)", file=sys.stderr, flush=True)
+        return base
+    print(f"using your newest run, {run} (name --checkpoint {DEFAULT_BASE} for the shipped base)",
+          file=sys.stderr, flush=True)
+    return run
 
 
 def first_non_finite(obj: Any, where: str = "payload") -> str | None:

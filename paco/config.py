@@ -39,11 +39,9 @@ COMPOSITION_INITS = ("normal", "row_sum_one")
 EXTREME_TESTS = ("total", "split")
 WARMUP_ACTIONS = ("policy", "uniform")
 EVAL_SEED = 12345
-"""Default reset seed of `paco eval`; `paco extend` scores its success tables with it too, so
-``paco eval --checkpoint OUT --episodes E`` reproduces them."""
-BEST_EVAL_SEED = EVAL_SEED + 500_000
-"""Default seed of the goal draws on which `paco eval` reports a run's best checkpoint (see
-`paco.envs.reseed_goal_draws`): other episodes than those it was chosen on."""
+"""Default seed of `paco eval`'s episode plan (`paco.evaluate.plan_episodes`); `paco extend`
+scores its success tables with it too, so ``paco eval --checkpoint OUT --episodes E``
+reproduces them."""
 
 
 @dataclass(frozen=True)
@@ -155,6 +153,10 @@ class TrainConfig:
     """Evaluate (and checkpoint) every this many total env steps."""
     eval_episodes: int = 10
     """Deterministic evaluation episodes per task."""
+    eval_init_noise: float = 0.0
+    """Offset (m, uniform per axis, at most this) of the hand's start in each evaluation
+    episode, so that a deterministic policy on a fixed goal runs distinct episodes; 0 (the
+    paper's evaluation) starts every episode from the task's own hand position."""
     seed: int = 0
     device: str = "auto"
     save_buffer: bool = False
@@ -162,6 +164,9 @@ class TrainConfig:
     log: LogConfig = field(default_factory=LogConfig)
 
 
+MAX_INIT_NOISE = 0.05
+"""The largest offset of the hand's start an evaluation may draw (5 cm): more would change
+the task, not vary its episodes."""
 MAX_GROUPS = 1024
 """The largest K a config may hold (``paco extend`` keeps grown runs within it too)."""
 
@@ -451,6 +456,8 @@ def validate(config: TrainConfig) -> TrainConfig:
         (config.exploration_steps <= 10**12, "exploration_steps must be <= 1e12"),
         (1 <= config.eval_every <= 10**12, "eval_every (--eval-every) must be in [1, 1e12]"),
         (1 <= config.eval_episodes <= 10**6, "eval_episodes (--eval-episodes) must be in [1, 1e6]"),
+        (0 <= config.eval_init_noise <= MAX_INIT_NOISE,
+         f"eval_init_noise must be in [0, {MAX_INIT_NOISE}] (metres)"),
         (0 <= config.seed < 2**32, "seed must be in [0, 2**32)"),
         (1 <= config.log.every <= 10**12, "log.every (--log-every) must be in [1, 1e12]"),
         (config.device in ("auto", "cpu", "cuda") or config.device.startswith("cuda:"),

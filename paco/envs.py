@@ -65,7 +65,8 @@ def short_name(task: str) -> str:
     return task.rsplit("-v", 1)[0]
 
 
-def _make_task_env(task: str, env: EnvConfig, seed: int, render: bool = False) -> gym.Env:
+def _make_task_env(task: str, env: EnvConfig, seed: int, render: bool = False,
+                   planned: bool = False) -> gym.Env:
     kwargs = {}
     if render:
         kwargs = {"render_mode": "rgb_array", "camera_name": "corner"}
@@ -83,27 +84,50 @@ def _make_task_env(task: str, env: EnvConfig, seed: int, render: bool = False) -
         # MT10-fixed: the first of the task's 50 seeded goals, for the whole run.
         e.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
         e.unwrapped.set_task(e.get_wrapper_attr("tasks")[0])
-    return e
+    return PlannedEpisodes(e) if planned else e
 
 
-def make_vector_env(tasks: Sequence[str], env: EnvConfig, seed: int) -> gym.vector.VectorEnv:
-    """One sub-env per task; ``seed`` fixes the goal sets, so train and eval share goals."""
-    fns = [partial(_make_task_env, t, env, seed) for t in tasks]
+class PlannedEpisodes(gym.Wrapper):
+    """An evaluation env whose episodes are chosen, not drawn: each reset takes the next goal
+    of a plan (indices into the task's 50 goals) and, if the plan has them, the next offset
+    of the hand's starting position. An evaluation is then the same episodes whatever the
+    env's random state (Meta-World ignores ``reset(seed=...)``), and distinct ones up to 50.
+    Without a plan it resets as the task's own env does."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._goals: list[int] = []
+        self._offsets: np.ndarray | None = None
+        self._episode = 0
+        self._hand_home = np.array(env.unwrapped.hand_init_pos, dtype=np.float64, copy=True)
+
+    def plan_episodes(self, goals: Sequence[int], offsets: np.ndarray | None) -> None:
+        """The goals (empty: keep the env's goal, as with fixed goals) and hand offsets (m)
+        of the episodes from the next reset on, cycled if more episodes are run."""
+        self._goals, self._offsets, self._episode = list(goals), offsets, 0
+        if self._goals:
+            self.env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+
+    def reset(self, **kwargs: object):
+        e = self._episode
+        self._episode += 1
+        if self._goals:
+            tasks = self.env.get_wrapper_attr("tasks")
+            self.env.unwrapped.set_task(tasks[self._goals[e % len(self._goals)]])
+        hand = self._hand_home
+        if self._offsets is not None and len(self._offsets):
+            hand = hand + self._offsets[e % len(self._offsets)]
+        self.env.unwrapped.hand_init_pos = hand
+        return self.env.reset(**kwargs)
+
+
+def make_vector_env(tasks: Sequence[str], env: EnvConfig, seed: int,
+                    planned: bool = False) -> gym.vector.VectorEnv:
+    """One sub-env per task; ``seed`` fixes the goal sets, so train and eval share goals.
+    ``planned`` makes evaluation envs (`PlannedEpisodes`)."""
+    fns = [partial(_make_task_env, t, env, seed, planned=planned) for t in tasks]
     cls = gym.vector.AsyncVectorEnv if env.vector_strategy == "async" else gym.vector.SyncVectorEnv
     return cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-
-
-def reseed_goal_draws(envs: gym.vector.VectorEnv, seed: int, env_seed: int) -> None:
-    """Make the envs draw their episodes' goals in a new order, chosen by ``seed``.
-
-    Meta-World ignores ``reset(seed=...)``: each reset draws its goal (of the task's 50, with
-    replacement) from the env's own generator, which ``env_seed`` (the run's seed) seeds when
-    the env is made, so every fresh env of a run replays the same draws, the ones its first
-    evaluation in training used. This reseeds that generator from both seeds, so the draws
-    differ from those of every env the run made; the 50 goals stay the same. With fixed goals
-    it changes nothing: every episode has the task's one goal.
-    """
-    envs.call("seed", int(np.random.SeedSequence([seed, env_seed]).generate_state(1)[0]))
 
 
 def make_render_env(task: str, env: EnvConfig, seed: int) -> gym.Env:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -11,8 +12,9 @@ import torch
 from paco.agent import MultiTaskSAC
 from paco.checkpoint import error_summary, read_checkpoint, resolve_checkpoint, selection_of
 from paco.config import TrainConfig, from_dict
-from paco.envs import ACTION_DIM, ALL_TASKS, OBS_DIM, resolve_task
+from paco.envs import ACTION_DIM, ALL_TASKS, OBS_DIM, make_vector_env, resolve_task
 from paco.errors import PacoError
+from paco.evaluate import evaluate_planned, format_table, plan_episodes, training_plan
 
 
 def agent_from_checkpoint(ckpt: dict[str, Any], source: Path | str = "checkpoint",
@@ -97,6 +99,63 @@ class Policy:
         action = actor.deterministic(x, w) if deterministic else actor.sample(x, w)[0]
         out = action.numpy()
         return out[0] if single else out
+
+
+@dataclass
+class Evaluation:
+    """A policy's deterministic evaluation on planned episodes (see `paco.evaluate`)."""
+
+    tasks: list[str]
+    success: np.ndarray
+    mean_return: np.ndarray
+    episodes: int
+    distinct: int
+    seed: int
+    init_noise: float
+    fresh: int | None = None
+    """For a best checkpoint: of the episodes, how many differ from those it was chosen on."""
+
+    def table(self) -> str:
+        return format_table(self.tasks, self.success, self.mean_return, self.distinct,
+                            self.episodes)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "episodes": self.episodes,
+            "distinct_episodes": self.distinct,
+            "seed": self.seed,
+            "init_noise": self.init_noise,
+            "success": dict(zip(self.tasks, map(float, self.success), strict=True)),
+            "mean_return": dict(zip(self.tasks, map(float, self.mean_return), strict=True)),
+            "mean_success": float(self.success.mean()),
+        }
+
+
+def evaluate_policy(policy: Policy, episodes: int, seed: int,
+                    init_noise: float | None = None) -> Evaluation:
+    """``policy`` on ``episodes`` planned episodes per task, chosen by ``seed``
+    (`paco.evaluate.plan_episodes`): ``paco eval`` and the end of ``paco train`` measure
+    here. A best checkpoint's plan puts the goals it was chosen on last, so that its episodes
+    are fresh ones as far as the task's 50 goals allow."""
+    cfg = policy.config
+    noise = cfg.eval_init_noise if init_noise is None else init_noise
+    chosen = policy.selection
+    avoid: tuple[int, ...] = ()
+    if chosen:
+        avoid = training_plan(cfg.seed, chosen["env_steps"], cfg.eval_episodes, cfg.env.goals,
+                              cfg.eval_init_noise).goals
+    plan = plan_episodes((seed,), episodes, cfg.env.goals, noise, avoid)
+    envs = make_vector_env(policy.tasks, cfg.env, cfg.seed, planned=True)
+    try:
+        out = evaluate_planned(policy.agent.eval_actions, envs, plan)
+    finally:
+        envs.close()
+    fresh = None
+    if chosen:
+        fresh = (episodes if noise > 0 else 0) if cfg.env.goals == "fixed" else \
+            sum(g not in set(avoid) for g in plan.goals)
+    return Evaluation(policy.tasks, out.success, out.mean_return, episodes, plan.distinct, seed,
+                      noise, fresh)
 
 
 def load(path: str | Path, best: bool = False) -> Policy:

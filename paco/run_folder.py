@@ -31,6 +31,7 @@ import torch
 from paco.agent import MultiTaskSAC
 from paco.checkpoint import (
     CONFIG_FILE,
+    METRICS_FILE,
     BrokenCheckpointError,
     atomic_write_bytes,
     atomic_write_json,
@@ -40,6 +41,7 @@ from paco.checkpoint import (
     run_checkpoints,
     save_checkpoint,
     selection_of,
+    shipped_base,
 )
 from paco.config import TrainConfig, from_dict, to_dict
 from paco.envs import metaworld_settings
@@ -174,6 +176,49 @@ def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
         raise PacoError(f"cannot create run folder {run_dir}: {e.strerror}") from None
 
 
+def resumed_run_dir(path: Path) -> Path:
+    """The run folder ``--resume`` names: a folder, or the short name of a shipped base."""
+    path = Path(path)
+    if not path.exists() and shipped_base(str(path)) is not None:
+        return shipped_base(str(path))
+    return path
+
+
+def fork_run(source: Path, run_dir: Path, overwrite: bool = False) -> Path:
+    """Start ``run_dir`` as a copy of ``source`` at its newest valid checkpoint (config.json,
+    the metrics up to it, the checkpoint, best.ckpt), so that resuming it continues
+    ``source`` while ``source`` stays as it is. config.json records where it came from."""
+    read_run_config(source)  # a clear error if it is no run folder
+    ckpt_file = next((f for f in reversed(run_checkpoints(source)) if _reads(f)), None)
+    if ckpt_file is None:
+        raise PacoError(f"cannot resume: {source} has no valid checkpoint to continue from")
+    prepare_run_dir(run_dir, resume=False, overwrite=overwrite)
+    env_steps = read_checkpoint(ckpt_file)["env_steps"]
+    record = json.loads((source / CONFIG_FILE).read_text())
+    record.pop("wandb_run_id", None)  # a W&B run of its own
+    record["forked_from"] = record.get("forked_from", []) + [
+        {"run": str(source), "env_steps": env_steps, "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}]
+    atomic_write_json(run_dir / CONFIG_FILE, record)
+    atomic_write_bytes(run_dir / "checkpoints" / ckpt_file.name, ckpt_file.read_bytes())
+    if best_checkpoint(source).exists():
+        atomic_write_bytes(best_checkpoint(run_dir), best_checkpoint(source).read_bytes())
+    metrics = source / METRICS_FILE
+    if metrics.exists():
+        atomic_write_bytes(run_dir / METRICS_FILE, metrics.read_bytes())
+        MetricsLog(run_dir / METRICS_FILE).load(env_steps)
+    print(f"continuing {source} at {env_steps} env steps in {run_dir} ({source} is left as it is)",
+          file=sys.stderr)
+    return run_dir
+
+
+def _reads(file: Path) -> bool:
+    try:
+        read_checkpoint(file)
+    except PacoError:
+        return False
+    return True
+
+
 def write_run_config(run_dir: Path, config: TrainConfig, tasks: list[str],
                      device: object) -> dict[str, Any]:
     """``config.json``: the full config, versions, Meta-World settings; resumes are appended.
@@ -185,6 +230,8 @@ def write_run_config(run_dir: Path, config: TrainConfig, tasks: list[str],
         "created": old.get("created", now),
         "resumed": old.get("resumed", []) + ([now] if old else []),
     }
+    if "forked_from" in old:
+        record["forked_from"] = old["forked_from"]
     wandb_id = old.get("wandb_run_id") or (new_wandb_id() if config.log.wandb else None)
     if wandb_id:
         record["wandb_run_id"] = wandb_id

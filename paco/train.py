@@ -36,7 +36,7 @@ from paco.envs import (
     true_next_obs,
 )
 from paco.errors import PacoError
-from paco.evaluate import Rollouts, evaluate_rollouts
+from paco.evaluate import Rollouts, evaluate_planned, training_plan
 from paco.fastpath import one_blas_thread
 from paco.figures import composition_image
 from paco.logger import RunLogger, check_wandb, run_logger
@@ -61,7 +61,6 @@ from paco.run_folder import (
 PHASES = ("act", "env", "store", "sample", "update", "log", "eval", "other")
 """The phases of the training loop that `PhaseClock` times (``log``: the training curves, each
 update's statistics summed and each point sent)."""
-EVAL_SEED_OFFSET = 1_000_003
 
 
 def resolve_device(name: str) -> torch.device:
@@ -93,6 +92,10 @@ class RunResult:
     wall_time: float
     agent: MultiTaskSAC | None = None
     stopped_by_signal: int | None = None
+    mean_return: np.ndarray | None = None
+    """The final evaluation's mean return per task (None for a run that logged none)."""
+    distinct: int | None = None
+    """How many distinct episodes per task stand behind the final evaluation."""
 
 
 class _StopFlag:
@@ -185,7 +188,12 @@ def _finished_run(run_dir: Path, config: TrainConfig, saved: TrainConfig | None,
     weigh_resumed(run_dir, ckpt, log.rows, read_best(run_dir))
     last = log.rows[-1] if log.rows else {}
     success = np.array([float(last.get(f"success_{t}") or "nan") for t in tasks])
-    return RunResult(run_dir, tasks, success, done, 0.0, agent_from_checkpoint(ckpt, run_dir))
+    returns = None
+    if all(last.get(f"return_{t}") for t in tasks):
+        returns = np.array([float(last[f"return_{t}"]) for t in tasks])
+    distinct = int(last["eval_distinct_episodes"]) if last.get("eval_distinct_episodes") else None
+    return RunResult(run_dir, tasks, success, done, 0.0, agent_from_checkpoint(ckpt, run_dir),
+                     mean_return=returns, distinct=distinct)
 
 
 class _Trainer:
@@ -215,7 +223,7 @@ class _Trainer:
         with _StopFlag() as stop, one_blas_thread(), self.logger:
             while self.vstep < self.total_vsteps and stop.signum is None:
                 self.collect()
-                if self.vstep >= self.config.exploration_steps:
+                if self.vstep >= self.learning_starts:
                     self.learn()
                 self.bar.update(self.num_tasks)
                 if self._curve_point_due():
@@ -253,7 +261,20 @@ class _Trainer:
         self.logger = self._open_logger(resume)
         self.agent.to(self.device)
         self._open_envs(ckpt)
+        self.learning_starts = self._learning_starts(ckpt)
         self._start_clocks()
+
+    def _learning_starts(self, ckpt: dict[str, Any] | None) -> int:
+        """The vector step of the first update: after the exploration steps, and on a resume
+        from a checkpoint without its replay buffer, after as many steps again of the current
+        policy, so that updates never sample an almost empty buffer."""
+        explore = self.config.exploration_steps
+        if ckpt is None or "buffer" in ckpt or self.vstep < explore:
+            return explore
+        print(f"{self.run_dir}: the checkpoint holds no replay buffer; refilling it with "
+              f"{explore} env steps per task of the current policy before updates resume",
+              file=sys.stderr)
+        return self.vstep + explore
 
     def _restore(self, ckpt: dict[str, Any]) -> None:
         """The agent, the step counts, the random streams, the buffer (if it was saved) and
@@ -282,7 +303,7 @@ class _Trainer:
         (a resume on an episode boundary redoes the reset it saved)."""
         config, num_tasks = self.config, self.num_tasks
         self.envs = make_vector_env(self.tasks, config.env, config.seed)
-        self.eval_envs = make_vector_env(self.tasks, config.env, config.seed)
+        self.eval_envs = make_vector_env(self.tasks, config.env, config.seed, planned=True)
         self.per_task_batch = max(1, config.agent.batch_size // num_tasks)
         self.total_vsteps = -(-config.total_steps // num_tasks)
         self.vstep = self.env_steps // num_tasks
@@ -308,9 +329,12 @@ class _Trainer:
         self.bar.set_postfix_str(f"success={last_success:.2f}")
         self.start_time, self.timer_steps = time.time(), self.env_steps
         self.success = np.full(self.num_tasks, np.nan)
+        self.mean_return: np.ndarray | None = None
+        self.distinct: int | None = None
         self.curves = _Curves(self.logger, self.tasks, device,
                               draws_w=config.agent.network != "onehot")  # onehot W: the identity
         self.clock = PhaseClock(sync=self.timings is not None and device.type == "cuda")
+        self.projection = _Projection(config.total_steps)
         self.interval = _IntervalClock(self.clock, self.env_steps)
         self.log_interval = _IntervalClock(self.clock, self.env_steps)
 
@@ -355,6 +379,7 @@ class _Trainer:
         self.clock.mark("update")
         self.curves.add(update)
         self.clock.mark("log")
+        self.projection.update_done(self.env_steps)
 
     def _fault_scale(self) -> torch.Tensor | None:
         """The per-task critic-loss scale of the `FaultInjection`, once its step is reached."""
@@ -389,7 +414,8 @@ class _Trainer:
         self.clock.mark("other")
         rollouts, row = self.evaluate()
         self.checkpoint(row["mean_success"])  # as metrics.csv has it, rounded
-        self.success = rollouts.success
+        self.success, self.mean_return, self.distinct = (rollouts.success, rollouts.mean_return,
+                                                         rollouts.distinct)
         self.bar.set_postfix_str(f"success={float(rollouts.success.mean()):.2f}")
         self.clock.mark("eval")
 
@@ -399,12 +425,15 @@ class _Trainer:
         config, env_steps = self.config, self.env_steps
         # this update diverged: its actions must not reach MuJoCo
         self._check_finite({"agent": self.agent.state_dict()})
-        rollouts = evaluate_rollouts(self.agent.eval_actions, self.eval_envs,
-                                     config.eval_episodes,
-                                     EVAL_SEED_OFFSET + config.seed * 7919 + self.vstep)
+        plan = training_plan(config.seed, env_steps, config.eval_episodes, config.env.goals,
+                             config.eval_init_noise)
+        rollouts = evaluate_planned(self.agent.eval_actions, self.eval_envs, plan)
         elapsed = time.time() - self.start_time
         row = self.stats.row(env_steps, self.updates, self.tasks, rollouts.success, self.agent,
                              (env_steps - self.timer_steps) / max(elapsed, 1e-9))
+        row |= {f"return_{t}": round(float(r), 3)
+                for t, r in zip(self.tasks, rollouts.mean_return, strict=True)}
+        row["eval_distinct_episodes"] = rollouts.distinct
         self.metrics.append(row | self.interval.row(env_steps))
         _log_extremes(self.run_dir, row, self.tasks, config.agent.extreme_loss)
         self.curves.evaluation(env_steps, rollouts, self.agent)  # flushed before the checkpoint
@@ -442,7 +471,8 @@ class _Trainer:
         if self.timings is not None:
             self.timings.update(self.clock.totals)
         return RunResult(self.run_dir, self.tasks, self.success, self.env_steps,
-                         time.time() - self.start_time, self.agent, self.stopped_by_signal)
+                         time.time() - self.start_time, self.agent, self.stopped_by_signal,
+                         self.mean_return, self.distinct)
 
     def _check_finite(self, obj: Any) -> None:
         bad = first_non_finite(obj)
@@ -453,6 +483,39 @@ class _Trainer:
         kept = run_checkpoints(self.run_dir)
         last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
         return PacoError(f"training diverged at {self.env_steps} env steps: {what}{last}")
+
+
+class _Projection:
+    """Once the first `UPDATES` updates are timed, says how long the rest of a long run takes
+    on this machine (the progress bar's ETA is meaningless before updates start)."""
+
+    UPDATES = 200
+    LONG = 3600.0
+    """Runs projected to take less than this many seconds are not told about."""
+
+    def __init__(self, total_steps: int) -> None:
+        self.total_steps = total_steps
+        self.seen = 0
+        self.start: tuple[float, int] | None = None
+
+    def update_done(self, env_steps: int) -> None:
+        self.seen += 1
+        if self.seen == 1:
+            self.start = (time.perf_counter(), env_steps)
+        elif self.seen == self.UPDATES + 1:
+            started, steps0 = self.start
+            rate = (env_steps - steps0) / max(time.perf_counter() - started, 1e-9)
+            left = (self.total_steps - env_steps) / rate
+            if left > self.LONG:
+                tqdm.write(f"paco train: {rate:,.0f} env steps/s here once updating: the "
+                           f"{self.total_steps - env_steps:,} env steps left take about "
+                           f"{_duration(left)} on this machine (Ctrl-C stops it with a "
+                           "checkpoint; --resume continues it)", file=sys.stderr)
+
+
+def _duration(seconds: float) -> str:
+    hours = seconds / 3600
+    return f"{hours / 24:.1f} days" if hours >= 48 else f"{hours:.1f} h"
 
 
 class PhaseClock:

@@ -84,7 +84,9 @@ def add_train_options(p: argparse._ActionsContainer, *,
     add("--wandb-project", help="W&B project (default: paco)")
     add("--wandb-group", help="W&B run group (paco sweep: the sweep's name)")
     add("--run-dir", type=Path, help="run folder (default: checkpoints/<run name>)")
-    add("--resume", type=Path, metavar="RUN_DIR", help="continue a stopped run")
+    add("--resume", type=Path, metavar="RUN_DIR",
+        help="continue a stopped run (or a shipped base, by name); with --run-dir, continue "
+             "it in that new folder and leave RUN_DIR as it is")
     add("--overwrite", action="store_true", help="replace an existing --run-dir")
     add("--inject-fault", metavar="TASK@STEP:SCALE",
         help="multiply TASK's critic loss by SCALE from env step STEP on (stability tests)")
@@ -181,22 +183,30 @@ def resumed_config(args: argparse.Namespace, saved):
 
 
 def run(args: argparse.Namespace) -> int:
-    from paco.checkpoint import DEFAULT_ROOT
+    from paco.checkpoint import DEFAULT_ROOT, is_shipped
     from paco.envs import task_list
     from paco.evaluate import format_table
-    from paco.run_folder import read_run_config
+    from paco.run_folder import fork_run, read_run_config, resumed_run_dir
     from paco.train import train
 
     if args.resume:
-        run_dir = args.resume
+        run_dir = resumed_run_dir(args.resume)
         if args.run_dir is not None and args.run_dir.resolve() != run_dir.resolve():
-            raise PacoError("--resume RUN_DIR names the run folder; drop --run-dir")
+            run_dir = fork_run(run_dir, args.run_dir, overwrite=args.overwrite)
+        elif is_shipped(run_dir):
+            raise PacoError(f"{run_dir} is a base shipped with paco, which paco train does not "
+                            f"change; continue it in a folder of your own: --resume "
+                            f"{args.resume} --run-dir checkpoints/NAME")
         cfg = resumed_config(args, read_run_config(run_dir))
     else:
         cfg = train_config_from_args(args)
         run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset or DEFAULT_PRESET, cfg)
     tasks = list(task_list(cfg.env))
     fault = parse_fault(args.inject_fault, tasks)
+    if not args.resume:
+        note = cost_note(args.preset or DEFAULT_PRESET, cfg, len(tasks))
+        if note:
+            print(note, file=sys.stderr)
     result = train(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,
                    progress=not args.no_progress, fault=fault)
     if result.stopped_by_signal is not None:
@@ -205,9 +215,51 @@ def run(args: argparse.Namespace) -> int:
         return 128 + result.stopped_by_signal
     print(f"\nfinal evaluation after {result.env_steps} env steps "
           f"({result.wall_time / 60:.1f} min):")
-    print(format_table(result.tasks, result.success))
+    print(format_table(result.tasks, result.success, result.mean_return, result.distinct,
+                       cfg.eval_episodes))
+    report_best(run_dir, cfg.eval_episodes)
     print(f"\nrun folder: {run_dir}")
     return 0
+
+
+def report_best(run_dir: Path, episodes: int) -> None:
+    """The run's best checkpoint, measured as ``paco eval --best`` does (on other episodes than
+    those it was chosen on, as many as the final table's), and how to use it."""
+    from paco.checkpoint import best_checkpoint
+    from paco.config import EVAL_SEED
+    from paco.eval_command import best_note
+    from paco.policy import evaluate_policy, load
+
+    if not best_checkpoint(run_dir).exists():
+        return
+    start = time.time()
+    best = load(run_dir, best=True)
+    result = evaluate_policy(best, episodes, EVAL_SEED)
+    print(f"\n{best_note(best.selection, result.fresh, episodes)} "
+          f"({time.time() - start:.0f} s):")
+    print(result.table())
+    print(f"use it with --best: `paco eval --checkpoint {run_dir} --best`, `paco extend "
+          f"--checkpoint {run_dir} --best ...`, or paco.load({str(run_dir)!r}, best=True)")
+
+
+CPU_SIZED_STEPS = 1_000_000
+"""A CPU run longer than this is told what fits a CPU better (quick is 300k)."""
+
+
+def cost_note(preset: str, cfg, num_tasks: int) -> str | None:
+    """For a long run on a CPU: its size, and what fits a CPU; None for any other run."""
+    from paco.train import resolve_device
+
+    if resolve_device(cfg.device).type != "cpu" or cfg.total_steps <= CPU_SIZED_STEPS:
+        return None
+    a = cfg.agent
+    size = (f"{num_tasks} tasks, K = {a.num_groups}, hidden {list(a.hidden)}, batch "
+            f"{a.batch_size}, {cfg.total_steps:,} env steps")
+    return (f"paco train: preset {preset} ({size}) on the CPU: no GPU is seen. On a CPU this "
+            "takes many hours; its projected time follows once updates start.\n"
+            "  What fits a CPU: `paco train --preset quick` (about 17 min on 2 cores), or the "
+            "shipped bases, with no training: `paco extend --new-task drawer-close-v2`, "
+            "`paco analyze --pca`.")
 
 
 def _run_name(preset: str, cfg) -> str:

@@ -29,8 +29,7 @@ from paco.checkpoint import (
     run_checkpoints,
 )
 from paco.cli import main
-from paco.config import BEST_EVAL_SEED, EVAL_SEED, TrainConfig, preset
-from paco.envs import make_vector_env, reseed_goal_draws
+from paco.config import EVAL_SEED, TrainConfig, preset
 from paco.errors import PacoError
 from paco.run_folder import is_new_best, read_best, save_best
 from paco.train import train
@@ -181,10 +180,10 @@ def eval_json(capsys, *argv: str) -> tuple[dict, str]:
 
 def test_eval_best_reports_fresh_episodes(history, capsys):
     best, err = eval_json(capsys, "--checkpoint", str(history), "--best", "--episodes", "1")
-    assert best["checkpoint"] == str(best_checkpoint(history)) and best["seed"] == BEST_EVAL_SEED
+    assert best["checkpoint"] == str(best_checkpoint(history)) and best["seed"] == EVAL_SEED
     assert best["chosen_on"] == {"mean_success": 0.5, "env_steps": 200}
     assert err.count("\n") == 1 and "best checkpoint" in err and "at 200 env steps" in err
-    assert "0.50" in err and "fresh episodes" in err
+    assert "0.50" in err and "on 1 other episode per task" in err
     newest, err = eval_json(capsys, "--checkpoint", str(history), "--episodes", "1")
     assert newest["seed"] == EVAL_SEED and "chosen_on" not in newest and err == ""
     assert newest["checkpoint"].endswith(checkpoint_name(400))
@@ -193,25 +192,18 @@ def test_eval_best_reports_fresh_episodes(history, capsys):
     assert main(["eval", "--checkpoint", str(best_checkpoint(history)), "--episodes", "1",
                  "--seed", "7"]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("best checkpoint: ") and "seeded 7" in out
+    assert out.startswith("best checkpoint: ") and "seed 7" in out
     assert f"checkpoint: {best_checkpoint(history)}" in out
 
 
-@pytest.mark.parametrize("goals", ["random", "fixed"])
-def test_reseeded_goal_draws_are_other_episodes(goals):
-    cfg = scenario(400)
-    envs = make_vector_env(TASKS[:1], replace(cfg.env, goals=goals), cfg.seed)
+def test_eval_best_puts_the_goals_it_was_chosen_on_last(history):
+    from paco.evaluate import training_plan
+    from paco.policy import evaluate_policy
 
-    def resets(reseed: int) -> np.ndarray:
-        reseed_goal_draws(envs, reseed, cfg.seed)
-        return np.stack([envs.reset(seed=[EVAL_SEED])[0] for _ in range(3)])
-
-    plain = np.stack([envs.reset(seed=[EVAL_SEED])[0] for _ in range(3)])  # as any fresh env draws
-    fresh = resets(BEST_EVAL_SEED)
-    assert np.array_equal(fresh, resets(BEST_EVAL_SEED))
-    envs.close()
-    # fixed goals: every episode has the task's one goal, so no seed makes others
-    assert np.array_equal(plain, fresh) == (goals == "fixed")
+    best = paco.load(history, best=True)
+    chosen_on = training_plan(4, 200, 2, "random").goals
+    assert evaluate_policy(best, 48, EVAL_SEED).fresh == 48
+    assert evaluate_policy(best, 50, EVAL_SEED).fresh == 50 - len(set(chosen_on))
 
 
 def test_load_best_gives_the_best_checkpoints_actions(history):

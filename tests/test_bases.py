@@ -1,0 +1,153 @@
+"""The trained bases shipped in checkpoints/, what the commands do without --checkpoint, and
+training that outlives its machine: resuming from a checkpoint without its replay buffer."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import paco
+import paco.checkpoint as checkpoint
+from paco.bases import SHIP_EPISODES, read_manifest, sha256, ship, verify
+from paco.buffer import TaskReplayBuffer
+from paco.checkpoint import SHIPPED_ROOT, read_checkpoint, run_checkpoints, shipped_bases
+from paco.cli import main
+from paco.config import preset
+from paco.train import _Projection, train
+
+SHIPPED = ("transfer", "quick")
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_each_shipped_base_matches_its_manifest_loads_and_acts(name):
+    manifest = verify(name)  # exactly one checkpoint, the one named, with its SHA-256
+    folder = SHIPPED_ROOT / name
+    file = folder / manifest["file"]
+    assert sha256(file) == manifest["sha256"] and file.stat().st_size == manifest["bytes"]
+    ckpt = read_checkpoint(file)  # the safe loader: magic, hash, weights_only
+    assert "buffer" not in ckpt and ckpt["env_steps"] == manifest["env_steps"]
+    assert ckpt["tasks"] == manifest["tasks"]
+    ev = manifest["evaluation"]
+    assert ev["episodes"] >= SHIP_EPISODES and set(ev["success"]) == set(manifest["tasks"])
+    assert manifest["solves"] == [t for t in manifest["tasks"] if ev["success"][t] >= 0.8]
+    for key in ("command", "commit", "seed", "goals", "episode_length", "resumes"):
+        assert key in manifest
+    policy = paco.load(name)  # by its short name
+    assert policy.path == file
+    obs = np.random.default_rng(0).normal(size=(5, 39)).astype(np.float32)
+    for task in policy.tasks:
+        actions = policy.act(obs, task)
+        assert actions.shape == (5, 4) and np.isfinite(actions).all()
+        assert np.abs(actions).max() <= 1.0
+
+
+def test_the_shipped_bases_are_small():
+    sizes = [read_manifest(SHIPPED_ROOT / n)["bytes"] for n in shipped_bases()]
+    assert set(SHIPPED) <= set(shipped_bases())
+    assert max(sizes) < 8 * 2**20 and sum(sizes) < 20 * 2**20
+
+
+def test_commands_use_the_users_newest_run_else_the_shipped_base(tmp_path, monkeypatch, capsys,
+                                                                smoke_run):
+    monkeypatch.chdir(tmp_path)  # a fresh clone's checkpoints/ holds no run of the user's
+    assert checkpoint.default_checkpoint() == SHIPPED_ROOT / "transfer"
+    assert "using the shipped base 'transfer'" in capsys.readouterr().err
+    (tmp_path / "checkpoints").mkdir()
+    run = Path("checkpoints") / "mine"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "step_000000000400.ckpt").write_bytes(
+        run_checkpoints(smoke_run.run_dir)[-1].read_bytes())
+    assert checkpoint.default_checkpoint() == run
+    assert "using your newest run" in capsys.readouterr().err
+
+
+def smoke(total_steps: int, save_buffer: bool = False):
+    return replace(preset("smoke"), total_steps=total_steps, save_buffer=save_buffer)
+
+
+@pytest.fixture
+def sample_sizes(monkeypatch):
+    """The buffer's size at every sample (the real sample still runs)."""
+    sizes: list[int] = []
+    original = TaskReplayBuffer.sample
+
+    def recording(self, per_task, generator=None):
+        sizes.append(self.size)
+        return original(self, per_task, generator)
+
+    monkeypatch.setattr(TaskReplayBuffer, "sample", recording)
+    return sizes
+
+
+def test_a_resume_without_the_buffer_refills_it_before_updating(tmp_path, sample_sizes, capsys):
+    cfg = smoke(400)
+    run = tmp_path / "run"
+    train(smoke(200), run, progress=False)
+    assert "buffer" not in read_checkpoint(run_checkpoints(run)[-1])
+    sample_sizes.clear()
+    capsys.readouterr()
+    result = train(cfg, run, resume=True, progress=False)
+    assert "refilling it with 50 env steps per task" in capsys.readouterr().err
+    explore = cfg.exploration_steps
+    assert sample_sizes[0] >= explore  # per task: the buffer holds one row per task and step
+    vsteps_after = (400 - 200) // len(result.tasks)
+    assert len(sample_sizes) == vsteps_after - explore + 1
+    ckpt = read_checkpoint(run_checkpoints(run)[-1])
+    assert ckpt["updates"] == read_checkpoint(run / "checkpoints" / "step_000000000200.ckpt")[
+        "updates"] + len(sample_sizes)
+
+
+def test_a_resume_with_the_buffer_updates_at_once(tmp_path, sample_sizes):
+    run = tmp_path / "run"
+    train(smoke(200, save_buffer=True), run, progress=False)
+    sample_sizes.clear()
+    train(smoke(400, save_buffer=True), run, resume=True, progress=False)
+    assert sample_sizes[0] == 200 // 2 + 1
+
+
+def test_a_shipped_base_is_continued_in_a_folder_of_ones_own(tmp_path, monkeypatch, capsys,
+                                                           smoke_run):
+    monkeypatch.setattr(checkpoint, "SHIPPED_ROOT", tmp_path / "shipped")
+    monkeypatch.setattr("paco.bases.SHIPPED_ROOT", tmp_path / "shipped")
+    base = ship(smoke_run.run_dir, "tiny", "paco train --preset smoke", "a test base", episodes=2)
+    manifest = read_manifest(base)
+    assert manifest["evaluation"]["episodes"] == 2 and manifest["resumes"] == 0
+    before = {p: p.read_bytes() for p in base.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    code = main(["train", "--resume", "tiny", "--steps", "600", "--no-progress"])
+    assert code == 2 and "does not change" in capsys.readouterr().err
+    mine = tmp_path / "mine"
+    assert main(["train", "--resume", "tiny", "--run-dir", str(mine), "--steps", "600",
+                 "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "is left as it is" in err and "refilling" in err
+    assert {p: p.read_bytes() for p in base.rglob("*") if p.is_file()} == before
+    record = json.loads((mine / "config.json").read_text())
+    assert record["forked_from"][0]["env_steps"] == 400 and len(record["resumed"]) == 1
+    assert read_checkpoint(run_checkpoints(mine)[-1])["env_steps"] == 600
+    # the fork can be shipped in turn, and its manifest counts the resumes it took
+    again = ship(mine, "tiny", "paco train --resume tiny --run-dir mine", "more", episodes=2)
+    assert read_manifest(again)["resumes"] == 1 and len(run_checkpoints(again)) == 1
+
+
+def test_a_long_run_is_told_its_projected_time(monkeypatch, capsys):
+    monkeypatch.setattr(_Projection, "UPDATES", 3)
+    monkeypatch.setattr(_Projection, "LONG", 0.0)
+    projection = _Projection(total_steps=10_000)
+    for step in range(0, 8, 2):  # the 4th update ends the timing, at 6 env steps
+        projection.update_done(step)
+    err = capsys.readouterr().err
+    assert "env steps/s here once updating" in err and "the 9,994 env steps left take" in err
+
+
+def test_a_cpu_run_of_the_paper_size_says_what_fits_a_cpu():
+    from paco.train_command import cost_note
+
+    note = cost_note("paper", replace(preset("paper"), device="cpu"), 10)
+    assert "preset paper (10 tasks, K = 5" in note and "20,000,000 env steps" in note
+    assert "--preset quick" in note and "paco extend --new-task drawer-close-v2" in note
+    assert cost_note("quick", replace(preset("quick"), device="cpu"), 3) is None
