@@ -428,7 +428,8 @@ class MultiTaskSAC(nn.Module):
         alpha_t = -(log_alpha.detach()[:, None] * entropy_gap).mean(1)
         extreme = self.is_extreme(CRITIC_SHARE * td.loss_per_task + actor_t + alpha_t)
         kept = self.keep(extreme, obs.shape[1])
-        loss = (sum(kept.only(err).pow(2).sum() for err in td.errors)
+        critic_weight = self.cfg.composition_critic_weight  # W's share; a rescale for the rest
+        loss = (critic_weight * sum(kept.only(err).pow(2).sum() for err in td.errors)
                 + 0.5 * kept.only(to_target).pow(2).sum()
                 + (alpha[:, None] * kept.only(log_prob)).sum()
                 - (log_alpha[:, None] * kept.only(entropy_gap)).sum()) / kept.samples
@@ -447,7 +448,8 @@ class MultiTaskSAC(nn.Module):
         actor, α and the actor's share of W. Returns what `learn_together` returns."""
         extreme = self.is_extreme(td.loss_per_task)
         kept = self.keep(extreme, obs.shape[1])
-        critic_loss = sum(kept.only(err).pow(2).sum() for err in td.errors) / kept.samples
+        critic_loss = (self.cfg.composition_critic_weight
+                       * sum(kept.only(err).pow(2).sum() for err in td.errors) / kept.samples)
         _zero_grad([self.composition_opt, self.critic_opt])
         critic_loss.backward()
         self.critic_opt.step()

@@ -95,6 +95,11 @@ class AgentConfig:
     tau: float = 0.005
     extreme_loss_threshold: float = 3e3
     """ε: a task whose loss exceeds it gets no gradient in that update (A.2.4)."""
+    composition_critic_weight: float = 0.5
+    """The critic loss's weight in W's gradient, which is this times the critic's plus the
+    actor's. 0.5 is the official code's: ALF's TD loss is zero on the second step of its
+    two-step batches and is averaged over both. For every other parameter this is only a
+    rescale, which Adam ignores; W is the one learned from both losses."""
     extreme_test: str = "total"
     """Which loss is tested against ε. ``total``: each task's critic, actor and α losses
     together, as the official code sums them, then all of that task's terms are masked;
@@ -181,6 +186,7 @@ LEGACY: dict[str, Any] = {
     "agent.std_transform": "tanh",
     "agent.init": "torch",
     "agent.composition_init": "row_sum_one",
+    "agent.composition_critic_weight": 1.0,
 }
 """How paco trained before it followed the official code (issue 13), by dotted key. A config
 read back without one of these keys was made before it existed, so `from_dict` gives it this
@@ -447,6 +453,8 @@ def validate(config: TrainConfig) -> TrainConfig:
         (0 <= a.gamma <= 1, "agent.gamma must be in [0, 1]"),
         (0 < a.tau <= 1, "agent.tau must be in (0, 1]"),
         (a.extreme_loss_threshold > 0, "agent.extreme_loss_threshold must be > 0"),
+        (math.isfinite(a.composition_critic_weight) and a.composition_critic_weight > 0,
+         "agent.composition_critic_weight must be a number > 0"),
         (1 <= config.total_steps <= 10**12, "total_steps (--steps) must be in [1, 1e12]"),
         (config.exploration_steps >= 0, "exploration_steps must be >= 0"),
         (1 <= config.buffer_size <= 10**10, "buffer_size must be in [1, 1e10]"),

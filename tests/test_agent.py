@@ -307,3 +307,22 @@ def test_eval_actions_are_the_deterministic_act_for_numpy_observations():
     obs = np.random.default_rng(0).normal(size=(T, 39))  # float64, as the envs give them
     expected = agent.act(torch.tensor(obs, dtype=torch.float32)[:, None], deterministic=True)
     np.testing.assert_array_equal(agent.eval_actions(obs), expected[:, 0].numpy())
+
+
+@pytest.mark.parametrize("extreme_test", ["total", "split"])
+def test_w_gradient_weighs_the_critic_by_composition_critic_weight(extreme_test):
+    """W's gradient is c · ∇critic + ∇actor: measured at c = 1 and 2, which give both parts,
+    then predicted at the official 0.5."""
+
+    def w_grad(weight: float) -> torch.Tensor:
+        agent = make_agent(composition_critic_weight=weight, extreme_test=extreme_test).double()
+        batch = {k: v.double() for k, v in make_batch().items()}
+        torch.manual_seed(7)  # the same policy samples each time
+        agent.update(batch)
+        return agent.composition.grad.clone()
+
+    g1, g2 = w_grad(1.0), w_grad(2.0)
+    critic, actor = g2 - g1, 2 * g1 - g2
+    assert critic.abs().max() > 1e-6 and actor.abs().max() > 1e-6  # both losses reach W
+    tol = 1e-9 if extreme_test == "total" else 1e-4  # split: the actor sees the stepped critic
+    torch.testing.assert_close(w_grad(0.5), 0.5 * critic + actor, rtol=tol, atol=tol)

@@ -57,6 +57,7 @@ OFFICIAL = {
     "agent.std_transform": "clipped_exp",  # clipped_exp(clip_value_min=-10, clip_value_max=2)
     "agent.init": "official",
     "agent.composition_init": "normal",  # TaskEncodingNetwork, last_kernel_initializer=None
+    "agent.composition_critic_weight": 0.5,  # TD loss zero-padded on step 2 of 2, then averaged
 }
 """The official code's value of every key issue 13 added (paco/examples/
 metaworld_mt10_paco_conf.py and the PaCo_ALF fork of ALF)."""
