@@ -21,6 +21,7 @@ from analysis.style import format_steps
 from paco.config import flatten, to_dict
 from paco.counts import count
 from paco.errors import PacoError
+from paco.evaluate import distinct_episodes
 
 STD_KIND = "sample standard deviation (ddof=1)"
 FINAL = "final"
@@ -116,6 +117,10 @@ def summarise(runs: list[Run], at_steps: list[int]) -> pd.DataFrame:
                     "num_groups": k,
                     "step": FINAL if step is None else str(step),  # BEST is "best"
                     "n_seeds": len(values),
+                    "eval_episodes": members[0].config.eval_episodes,
+                    "distinct_episodes": distinct_episodes(
+                        members[0].config.eval_episodes, members[0].config.env.goals,
+                        members[0].config.eval_init_noise),
                     "seeds": " ".join(str(r.seed) for r, _ in found),
                     "success_mean": float(values.mean()) if len(values) else np.nan,
                     "success_std": float(values.std(ddof=1)) if len(values) > 1 else np.nan,
@@ -204,7 +209,11 @@ def grid(df: pd.DataFrame) -> tuple[list[str], list[list[str]], list[str]]:
 def caption(df: pd.DataFrame) -> str:
     """What the numbers of one setting's table are."""
     runs = int(df[df["step"] == FINAL]["n_seeds"].sum())
-    return (f"Success rate (%) of {runs} run{'s' if runs != 1 else ''}: mean ± {STD_KIND} "
+    episodes, distinct = int(df["eval_episodes"].min()), int(df["distinct_episodes"].min())
+    behind = f"each evaluation {episodes} episodes per task, {distinct} distinct"
+    if distinct == 1 and episodes > 1:
+        behind += " (a deterministic policy on a fixed goal repeats one episode)"
+    return (f"Success rate (%) of {runs} run{'s' if runs != 1 else ''} ({behind}): mean ± {STD_KIND} "
             "over seeds; a value without ± comes from one seed, and (n=N) marks a value over "
             "fewer seeds than its row's. A step column uses each run's nearest evaluation "
             "(shown in brackets when it is not the step itself); 'best' is each run's best "

@@ -15,11 +15,20 @@ except metadata.PackageNotFoundError:  # running from a source tree that is not 
 
 
 def load(path, best=False):
-    """Load a checkpoint file, or a run folder's newest checkpoint (with ``best=True``, its
-    best one, ``checkpoints/best.ckpt``), as a `paco.policy.Policy`."""
+    """Load a checkpoint file, a run folder's newest checkpoint (with ``best=True``, its
+    best one, ``checkpoints/best.ckpt``) or a shipped base by name (``"transfer"``), as a
+    `paco.policy.Policy`."""
     from paco.policy import load as _load
 
     return _load(path, best)
 
 
-__all__ = ["__version__", "load"]
+def evaluate_policy(policy, episodes, seed=12345, init_noise=None):
+    """``paco eval``'s measurement of a loaded policy: ``episodes`` planned episodes per task,
+    chosen by ``seed`` (see `paco.policy.evaluate_policy`)."""
+    from paco.policy import evaluate_policy as _evaluate
+
+    return _evaluate(policy, episodes, seed, init_noise)
+
+
+__all__ = ["__version__", "evaluate_policy", "load"]

@@ -97,6 +97,9 @@ def ship(run_dir: Path, name: str, command: str, description: str,
         "command": command,
         "commit": ckpt["versions"].get("paco_commit", "unknown"),
         "env_steps": ckpt["env_steps"],
+        "total_steps": cfg["total_steps"],
+        "finished": ckpt["env_steps"] >= cfg["total_steps"],
+        "continue_with": f"paco train --resume {name} --run-dir checkpoints/{name}-more",
         "seed": record["seed"],
         "goals": cfg["env"]["goals"],
         "episode_length": cfg["env"]["episode_length"],
@@ -149,7 +152,8 @@ def readme_table() -> str:
         scores = ", ".join(f"{t.removesuffix('-v3')} {s:.2f}" for t, s in ev["success"].items())
         rows.append(f"| `{name}` | {scores} ({ev['episodes']}, {ev['distinct_episodes']} distinct) | "
                     f"{', '.join(t.removesuffix('-v3') for t in m['solves']) or 'none'} | "
-                    f"{m['env_steps']:,} | {m['goals']}, {m['episode_length']} steps | "
+                    f"{m['env_steps']:,} of {m['total_steps']:,} | {m['goals']}, "
+                    f"{m['episode_length']} steps | "
                     f"{m['resumes']} | {m['bytes'] / 2**20:.1f} MiB |")
     return "\n".join(rows)
 

@@ -64,6 +64,11 @@ def plan_episodes(seed: int | Sequence[int], episodes: int, goals: str, init_noi
     return EpisodePlan(episodes, chosen, offsets)
 
 
+def distinct_episodes(episodes: int, goals: str, init_noise: float = 0.0) -> int:
+    """How many distinct episodes per task an evaluation of ``episodes`` stands on."""
+    return plan_episodes((0,), episodes, goals, init_noise).distinct
+
+
 def training_plan(run_seed: int, env_steps: int, episodes: int, goals: str,
                   init_noise: float = 0.0) -> EpisodePlan:
     """The episodes of ``paco train``'s evaluation at ``env_steps``: fixed by the run's seed and

@@ -129,6 +129,8 @@ def test_a_shipped_base_is_continued_in_a_folder_of_ones_own(tmp_path, monkeypat
     record = json.loads((mine / "config.json").read_text())
     assert record["forked_from"][0]["env_steps"] == 400 and len(record["resumed"]) == 1
     assert read_checkpoint(run_checkpoints(mine)[-1])["env_steps"] == 600
+    code = main(["train", "--resume", "tiny", "--run-dir", str(mine), "--no-progress"])
+    assert code == 2 and "already exists" in capsys.readouterr().err  # never over a run
     # the fork can be shipped in turn, and its manifest counts the resumes it took
     again = ship(mine, "tiny", "paco train --resume tiny --run-dir mine", "more", episodes=2)
     assert read_manifest(again)["resumes"] == 1 and len(run_checkpoints(again)) == 1

@@ -213,7 +213,6 @@ def test_resuming_a_finished_run_reports_its_final_evaluation(capsys, tmp_path, 
                                              "agent.extreme_loss (the run has 'mask_reset')"]),
     (["--set", "total_steps=800"], ["total_steps (the run has 400)"]),
     (["--preset", "quick"], ["keeps its config", "env.tasks"]),
-    (["--run-dir", "elsewhere"], ["drop --run-dir"]),
 ])
 def test_resume_refuses_options_that_change_the_run(capsys, tmp_path, smoke_run, extra, needles):
     run = _copy_run(smoke_run, tmp_path)
