@@ -85,7 +85,9 @@ def test_resume_continues_the_curves_with_no_step_twice_or_missing(tmp_path):
     train(cfg, run, resume=True, progress=False)
     events = curves(run / "tb")
     assert steps(events, "perf/env_steps_per_s") == list(range(50, 801, 50))
-    assert steps(events, "critic_loss/push-v3") == list(range(100, 801, 50))
+    # the checkpoint holds no buffer: the resume refills it for 50 steps per task (400 to 500)
+    # before updating again, so the update statistics have no point in between
+    assert steps(events, "critic_loss/push-v3") == [*range(100, 401, 50), *range(500, 801, 50)]
     assert steps(events, "success/mean") == [200, 400, 600, 800]
     assert [i.step for i in events.Images("W")] == [200, 400, 600, 800]
     for tag in events.Tags()["scalars"]:
