@@ -13,7 +13,8 @@ Developers ship or update a base with::
     python -m paco.bases ship RUN_DIR --name transfer --command "paco train ..." \\
         --description "..."
 
-and check every shipped file with ``python -m paco.bases verify``.
+check every shipped file with ``python -m paco.bases verify``, and rewrite the table of
+checkpoints/README.md with ``python -m paco.bases table``.
 """
 
 from __future__ import annotations
@@ -158,6 +159,21 @@ def readme_table() -> str:
     return "\n".join(rows)
 
 
+TABLE_START, TABLE_END = "<!-- bases table: python -m paco.bases table -->", "<!-- end of table -->"
+
+
+def write_readme_table(readme: Path | None = None) -> Path:
+    """Put `readme_table` between its markers in checkpoints/README.md."""
+    readme = readme or SHIPPED_ROOT / "README.md"
+    text = readme.read_text()
+    head, _, rest = text.partition(TABLE_START)
+    _, _, tail = rest.partition(TABLE_END)
+    if not rest:
+        raise PacoError(f"{readme} has no line {TABLE_START}")
+    atomic_write_bytes(readme, f"{head}{TABLE_START}\n{readme_table()}\n{TABLE_END}{tail}".encode())
+    return readme
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m paco.bases", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="what", required=True)
@@ -169,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--episodes", type=int, default=SHIP_EPISODES)
     s.add_argument("--init-noise", type=float)
     sub.add_parser("verify", help="check every shipped base's file against its manifest")
-    sub.add_parser("table", help="print the shipped bases as a Markdown table")
+    sub.add_parser("table", help="write the shipped bases' table into checkpoints/README.md")
     args = parser.parse_args(argv)
     try:
         if args.what == "ship":
@@ -182,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
                 m = verify(name)
                 print(f"{name}: {m['file']} sha256 {m['sha256'][:12]}... ok")
         else:
-            print(readme_table())
+            print(f"wrote {write_readme_table()}")
     except PacoError as e:
         print(f"python -m paco.bases: error: {e}", file=sys.stderr)
         return 2
