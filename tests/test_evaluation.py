@@ -99,11 +99,15 @@ def test_eval_seed_chooses_the_episodes(smoke_run, capsys):
     assert set(one["mean_return"]) == set(smoke_run.tasks)
 
 
+TASKS = ("drawer-close-v3", "reach-v3")
+
+
 def scenario(total_steps: int, save_buffer: bool):
+    """Smoke-size drawer-close and reach, seed 4, 2 episodes per evaluation: its mean success
+    varies from one evaluation to the next (0, 0.5, 0, 0)."""
     cfg = preset("smoke")
-    return replace(cfg, env=replace(cfg.env, tasks=("reach-v3", "drawer-close-v3")), seed=2,
-                   eval_every=100, eval_episodes=3, save_buffer=save_buffer,
-                   total_steps=total_steps)
+    return replace(cfg, env=replace(cfg.env, tasks=TASKS), seed=4, eval_every=100,
+                   eval_episodes=2, save_buffer=save_buffer, total_steps=total_steps)
 
 
 @pytest.fixture
@@ -127,8 +131,8 @@ def metrics(run) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-EVALUATED = ("env_steps", "mean_success", "success_reach-v3", "success_drawer-close-v3",
-             "return_reach-v3", "return_drawer-close-v3", "eval_distinct_episodes")
+EVALUATED = ("env_steps", "mean_success", "success_drawer-close-v3", "success_reach-v3",
+             "return_drawer-close-v3", "return_reach-v3", "eval_distinct_episodes")
 
 
 @pytest.mark.parametrize("save_buffer", [True, False])
@@ -143,7 +147,7 @@ def test_a_resumed_run_evaluates_the_episodes_of_the_uninterrupted_one(
     train(scenario(400, save_buffer), half, resume=True, progress=False)
     assert planned_goals == uninterrupted and len(set(uninterrupted)) == 4
     rows = [[r[k] for k in EVALUATED] for r in metrics(whole)]
+    assert len({r[1] for r in rows}) > 1  # success varies, so equal rows say something
     if save_buffer:  # it trains exactly as the uninterrupted run: every evaluated number agrees
         assert [[r[k] for k in EVALUATED] for r in metrics(half)] == rows
-        assert len({r[1] for r in rows}) > 1 or len({r[4] for r in rows}) > 1
-    assert {r[-1] for r in rows} == {"3"}
+    assert {r[-1] for r in rows} == {"2"}
