@@ -217,8 +217,14 @@ def test_pca_needs_three_tasks(two_task_run, capsys):
     assert not (two_task_run / "analysis").exists(), "nothing is written before the check"
 
 
-def test_no_checkpoint_anywhere(tmp_path, monkeypatch, capsys):
+@pytest.fixture
+def no_bases(tmp_path, monkeypatch):
+    """An empty working folder, and a paco installed without its shipped bases (a wheel)."""
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("paco.checkpoint.SHIPPED_ROOT", tmp_path / "no-shipped-bases")
+
+
+def test_no_checkpoint_anywhere(no_bases, capsys):
     rc, _, err = analyze(capsys, "--heatmap")
     one_line_error(rc, err, "no checkpoints under checkpoints/")
 
@@ -245,9 +251,8 @@ def test_cli_module_is_cheap_to_import():
 
 
 @pytest.mark.parametrize("view", ["--tables", "--video", "--pca"])
-def test_all_with_a_named_view_and_no_checkpoint_is_an_error(tmp_path, monkeypatch, capsys, view):
+def test_all_with_a_named_view_and_no_checkpoint_is_an_error(no_bases, capsys, view):
     """Under --all, views without inputs are skipped with a note; a named one is an error."""
-    monkeypatch.chdir(tmp_path)
     rc, printed, err = analyze(capsys, "--all", view)
     expected = video.problem() if view == "--video" and video.problem() else "no checkpoints under"
     *notes, last = err.strip().splitlines()
@@ -256,8 +261,7 @@ def test_all_with_a_named_view_and_no_checkpoint_is_an_error(tmp_path, monkeypat
     assert all(line.startswith("note: skipping --") for line in notes)
 
 
-def test_all_alone_without_inputs_writes_only_the_papers_views(tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)
+def test_all_alone_without_inputs_writes_only_the_papers_views(no_bases, capsys):
     rc, printed, err = analyze(capsys, "--all")
     assert rc == 0
     assert printed and all(p.startswith("paco-paper/") for p in printed)

@@ -153,3 +153,19 @@ def test_a_cpu_run_of_the_paper_size_says_what_fits_a_cpu():
     assert "preset paper (10 tasks, K = 5" in note and "20,000,000 env steps" in note
     assert "--preset quick" in note and "paco extend --new-task drawer-close-v2" in note
     assert cost_note("quick", replace(preset("quick"), device="cpu"), 3) is None
+
+
+def test_a_fresh_clone_analyzes_and_evaluates_the_shipped_base(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # no run of the user's
+    capsys.readouterr()
+    assert main(["analyze", "--pca", "--out", str(tmp_path / "figs")]) == 0
+    out, err = capsys.readouterr()
+    assert "using the shipped base 'transfer'" in err
+    shipped = read_manifest(SHIPPED_ROOT / "transfer")["file"]  # checkpoints/step_N.ckpt
+    assert str(tmp_path / "figs" / f"pca_{Path(shipped).stem}.png") in out.splitlines()
+    assert main(["eval", "--episodes", "1", "--json"]) == 0
+    out, err = capsys.readouterr()
+    report = json.loads(out)
+    assert "using the shipped base 'transfer'" in err
+    assert report["checkpoint"] == str(SHIPPED_ROOT / "transfer" / shipped)
+    assert set(report["success"]) == {"reach-v3", "door-open-v3", "drawer-open-v3"}
