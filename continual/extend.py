@@ -42,7 +42,7 @@ from paco.checkpoint import (
 from paco.config import EVAL_SEED, LogConfig, TrainConfig, from_dict, replay_capacity
 from paco.envs import make_vector_env, resolve_tasks, short_name
 from paco.errors import PacoError
-from paco.evaluate import evaluate_planned, plan_episodes
+from paco.evaluate import distinct_episodes, evaluate_planned, plan_episodes
 from paco.logger import RunLogger, run_logger
 from paco.policy import agent_from_checkpoint, load_checkpoint
 from paco.run_folder import checkpoint_payload, run_record, seed_everything
@@ -335,8 +335,8 @@ def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         "new_tasks": new_tasks,
         "options": asdict(opts),
         "eval_seed": EVAL_SEED,
-        "eval_distinct_episodes": plan_episodes((EVAL_SEED,), episodes, config.env.goals,
-                                                config.eval_init_noise).distinct,
+        "eval_distinct_episodes": distinct_episodes(episodes, config.env.goals,
+                                                    config.eval_init_noise),
         "stages": [],
         "forgetting_matrix": {"tasks": all_tasks, "stages": ["base"], "success": matrix_rows},
         "report": str(out / EXTENSION_FILE),

@@ -23,9 +23,9 @@ def load(path, best=False):
     return _load(path, best)
 
 
-def evaluate_policy(policy, episodes, seed=12345, init_noise=None):
+def evaluate_policy(policy, episodes, seed=None, init_noise=None):
     """``paco eval``'s measurement of a loaded policy: ``episodes`` planned episodes per task,
-    chosen by ``seed`` (see `paco.policy.evaluate_policy`)."""
+    chosen by ``seed`` (default: ``paco eval``'s; see `paco.policy.evaluate_policy`)."""
     from paco.policy import evaluate_policy as _evaluate
 
     return _evaluate(policy, episodes, seed, init_noise)

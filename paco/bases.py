@@ -28,9 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from paco.checkpoint import (
-    CONFIG_FILE,
     MANIFEST_FILE,
-    METRICS_FILE,
     SHIPPED_ROOT,
     atomic_write_bytes,
     atomic_write_json,
@@ -66,7 +64,7 @@ def ship(run_dir: Path, name: str, command: str, description: str,
     it as ``paco eval --episodes EPISODES`` does, and write its manifest. The old base, if
     any, is replaced only once the new one is complete."""
     from paco.policy import evaluate_policy, load
-    from paco.run_folder import MetricsLog, newest_valid_checkpoint
+    from paco.run_folder import copy_run_files, newest_valid_checkpoint
 
     if not name.replace("-", "").isalnum():
         raise PacoError(f"a base's name is letters, digits and dashes, not {name!r}")
@@ -74,16 +72,11 @@ def ship(run_dir: Path, name: str, command: str, description: str,
     ckpt = newest_valid_checkpoint(run_dir)
     if ckpt is None:
         raise PacoError(f"{run_dir} has no valid checkpoint to ship")
-    record = json.loads((run_dir / CONFIG_FILE).read_text())
     staging = SHIPPED_ROOT / f".{name}.staging"
     shutil.rmtree(staging, ignore_errors=True)
     file = staging / "checkpoints" / checkpoint_name(ckpt["env_steps"])
     save_checkpoint(file, {k: v for k, v in ckpt.items() if k != "buffer"})
-    record.pop("wandb_run_id", None)
-    atomic_write_json(staging / CONFIG_FILE, record)
-    if (run_dir / METRICS_FILE).exists():
-        atomic_write_bytes(staging / METRICS_FILE, (run_dir / METRICS_FILE).read_bytes())
-        MetricsLog(staging / METRICS_FILE).load(ckpt["env_steps"])
+    record = copy_run_files(run_dir, staging, ckpt["env_steps"])
 
     result = evaluate_policy(load(file), episodes, EVAL_SEED, init_noise)
     cfg = record["config"]

@@ -141,9 +141,7 @@ def resolve_checkpoint(path: str | Path, best: bool = False) -> Path:
     """A checkpoint file, or a run folder meaning its newest checkpoint (with ``best``, its
     best one), or the short name of a shipped base (``transfer``). Every command and
     ``paco.load`` resolve what they are given here."""
-    path = Path(path)
-    if not path.exists() and shipped_base(str(path)) is not None:
-        path = shipped_base(str(path))
+    path = named(path)
     if best:
         return _best_of(path)
     if path.is_dir():
@@ -203,6 +201,14 @@ def shipped_base(name: str) -> Path | None:
     folder = SHIPPED_ROOT / name
     plain = name and "/" not in name and name not in (".", "..")
     return folder if plain and (folder / MANIFEST_FILE).is_file() else None
+
+
+def named(path: str | Path) -> Path:
+    """``path``, or the shipped base it names when no such file or folder exists here."""
+    path = Path(path)
+    if path.exists():
+        return path
+    return shipped_base(str(path)) or path
 
 
 def shipped_bases() -> list[str]:

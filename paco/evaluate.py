@@ -121,31 +121,21 @@ def evaluate_planned(policy: PolicyFn, envs: gym.vector.VectorEnv, plan: Episode
     return out
 
 
-def evaluate(
-    policy: PolicyFn, envs: gym.vector.VectorEnv, episodes: int, seed: int
-) -> np.ndarray:
-    """Success fraction per task, in [0, 1], over ``episodes`` episodes each, the first reset
-    seeded with ``seed`` (the episodes are the envs' own draws; see `evaluate_planned`)."""
-    return rollouts(policy, envs, episodes, [seed + i for i in range(envs.num_envs)]).success
-
-
 def format_table(tasks: list[str], success: np.ndarray, mean_return: np.ndarray | None = None,
                  distinct: int | None = None, episodes: int | None = None) -> str:
     """A plain-text per-task success table with the mean on the last line, the mean return
     per task if given, and a last line saying how many distinct episodes are behind it."""
     width = max(len("mean"), *(len(t) for t in tasks))
-    head = f"{'task':<{width}}  success"
-    rule = f"{'-' * width}  -------"
-    if mean_return is not None:
-        head, rule = head + "    return", rule + "  --------"
-    rows = [(t, s, None if mean_return is None else r)
-            for t, s, r in zip(tasks, success, mean_return if mean_return is not None
-                               else [None] * len(tasks), strict=True)]
-    rows.append(("mean", float(np.mean(success)),
-                 None if mean_return is None else float(np.mean(mean_return))))
-    lines = [head, rule]
-    for name, s, r in rows:
-        lines.append(f"{name:<{width}}  {s:7.2f}" + ("" if r is None else f"  {r:8.1f}"))
+    names = [*tasks, "mean"]
+    success = [*success, float(np.mean(success))]
+    lines = [f"{'task':<{width}}  success", f"{'-' * width}  -------"]
+    if mean_return is None:
+        lines += [f"{n:<{width}}  {s:7.2f}" for n, s in zip(names, success, strict=True)]
+    else:
+        lines = [lines[0] + "    return", lines[1] + "  --------"]
+        returns = [*mean_return, float(np.mean(mean_return))]
+        lines += [f"{n:<{width}}  {s:7.2f}  {r:8.1f}"
+                  for n, s, r in zip(names, success, returns, strict=True)]
     if distinct is not None and episodes is not None:
         lines.append(episodes_line(episodes, distinct))
     return "\n".join(lines)

@@ -11,7 +11,7 @@ import torch
 
 from paco.agent import MultiTaskSAC
 from paco.checkpoint import error_summary, read_checkpoint, resolve_checkpoint, selection_of
-from paco.config import TrainConfig, from_dict
+from paco.config import EVAL_SEED, TrainConfig, from_dict
 from paco.envs import ACTION_DIM, ALL_TASKS, OBS_DIM, make_vector_env, resolve_task
 from paco.errors import PacoError
 from paco.evaluate import evaluate_planned, format_table, plan_episodes, training_plan
@@ -131,12 +131,13 @@ class Evaluation:
         }
 
 
-def evaluate_policy(policy: Policy, episodes: int, seed: int,
+def evaluate_policy(policy: Policy, episodes: int, seed: int | None = None,
                     init_noise: float | None = None) -> Evaluation:
-    """``policy`` on ``episodes`` planned episodes per task, chosen by ``seed``
-    (`paco.evaluate.plan_episodes`): ``paco eval`` and the end of ``paco train`` measure
-    here. A best checkpoint's plan puts the goals it was chosen on last, so that its episodes
-    are fresh ones as far as the task's 50 goals allow."""
+    """``policy`` on ``episodes`` planned episodes per task, chosen by ``seed`` (default
+    `EVAL_SEED`; `paco.evaluate.plan_episodes`): ``paco eval`` and the end of ``paco train``
+    measure here. A best checkpoint's plan puts the goals it was chosen on last, so that its
+    episodes are fresh ones as far as the task's 50 goals allow."""
+    seed = EVAL_SEED if seed is None else seed
     cfg = policy.config
     noise = cfg.eval_init_noise if init_noise is None else init_noise
     chosen = policy.selection
@@ -151,9 +152,10 @@ def evaluate_policy(policy: Policy, episodes: int, seed: int,
     finally:
         envs.close()
     fresh = None
-    if chosen:
-        fresh = (episodes if noise > 0 else 0) if cfg.env.goals == "fixed" else \
-            sum(g not in set(avoid) for g in plan.goals)
+    if chosen and cfg.env.goals == "fixed":  # one goal: only a varied start makes others
+        fresh = episodes if noise > 0 else 0
+    elif chosen:
+        fresh = sum(g not in avoid for g in plan.goals)
     return Evaluation(policy.tasks, out.success, out.mean_return, episodes, plan.distinct, seed,
                       noise, fresh)
 

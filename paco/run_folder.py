@@ -41,7 +41,6 @@ from paco.checkpoint import (
     run_checkpoints,
     save_checkpoint,
     selection_of,
-    shipped_base,
 )
 from paco.config import TrainConfig, from_dict, to_dict
 from paco.envs import metaworld_settings
@@ -176,47 +175,43 @@ def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
         raise PacoError(f"cannot create run folder {run_dir}: {e.strerror}") from None
 
 
-def resumed_run_dir(path: Path) -> Path:
-    """The run folder ``--resume`` names: a folder, or the short name of a shipped base."""
-    path = Path(path)
-    if not path.exists() and shipped_base(str(path)) is not None:
-        return shipped_base(str(path))
-    return path
-
-
 def fork_run(source: Path, run_dir: Path, overwrite: bool = False) -> Path:
     """Start ``run_dir`` as a copy of ``source`` at its newest valid checkpoint (config.json,
     the metrics up to it, the checkpoint, best.ckpt), so that resuming it continues
     ``source`` while ``source`` stays as it is. config.json records where it came from."""
     read_run_config(source)  # a clear error if it is no run folder
-    ckpt_file = next((f for f in reversed(run_checkpoints(source)) if _reads(f)), None)
-    if ckpt_file is None:
+    for ckpt_file in reversed(run_checkpoints(source)):  # source is only read, never mended
+        try:
+            env_steps = read_checkpoint(ckpt_file)["env_steps"]
+            break
+        except PacoError:
+            continue
+    else:
         raise PacoError(f"cannot resume: {source} has no valid checkpoint to continue from")
     prepare_run_dir(run_dir, resume=False, overwrite=overwrite)
-    env_steps = read_checkpoint(ckpt_file)["env_steps"]
-    record = json.loads((source / CONFIG_FILE).read_text())
-    record.pop("wandb_run_id", None)  # a W&B run of its own
-    record["forked_from"] = record.get("forked_from", []) + [
-        {"run": str(source), "env_steps": env_steps, "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}]
-    atomic_write_json(run_dir / CONFIG_FILE, record)
+    forked = json.loads((source / CONFIG_FILE).read_text()).get("forked_from", [])
+    copy_run_files(source, run_dir, env_steps, forked_from=forked + [
+        {"run": str(source), "env_steps": env_steps, "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}])
     atomic_write_bytes(run_dir / "checkpoints" / ckpt_file.name, ckpt_file.read_bytes())
     if best_checkpoint(source).exists():
         atomic_write_bytes(best_checkpoint(run_dir), best_checkpoint(source).read_bytes())
-    metrics = source / METRICS_FILE
-    if metrics.exists():
-        atomic_write_bytes(run_dir / METRICS_FILE, metrics.read_bytes())
-        MetricsLog(run_dir / METRICS_FILE).load(env_steps)
     print(f"continuing {source} at {env_steps} env steps in {run_dir} ({source} is left as it is)",
           file=sys.stderr)
     return run_dir
 
 
-def _reads(file: Path) -> bool:
-    try:
-        read_checkpoint(file)
-    except PacoError:
-        return False
-    return True
+def copy_run_files(source: Path, run_dir: Path, env_steps: int, **extra: Any) -> dict[str, Any]:
+    """Copy ``source``'s config.json (with ``extra`` keys, and without its W&B id: a copy logs
+    as a run of its own) and its metrics up to ``env_steps`` into ``run_dir``; return the
+    config record written."""
+    record = json.loads((Path(source) / CONFIG_FILE).read_text()) | extra
+    record.pop("wandb_run_id", None)
+    atomic_write_json(run_dir / CONFIG_FILE, record)
+    metrics = Path(source) / METRICS_FILE
+    if metrics.exists():
+        atomic_write_bytes(run_dir / METRICS_FILE, metrics.read_bytes())
+        MetricsLog(run_dir / METRICS_FILE).load(env_steps)
+    return record
 
 
 def write_run_config(run_dir: Path, config: TrainConfig, tasks: list[str],

@@ -183,14 +183,14 @@ def resumed_config(args: argparse.Namespace, saved):
 
 
 def run(args: argparse.Namespace) -> int:
-    from paco.checkpoint import DEFAULT_ROOT, is_shipped
+    from paco.checkpoint import DEFAULT_ROOT, is_shipped, named
     from paco.envs import task_list
     from paco.evaluate import format_table
-    from paco.run_folder import fork_run, read_run_config, resumed_run_dir
+    from paco.run_folder import fork_run, read_run_config
     from paco.train import train
 
     if args.resume:
-        run_dir = resumed_run_dir(args.resume)
+        run_dir = named(args.resume)
         if args.run_dir is not None and args.run_dir.resolve() != run_dir.resolve():
             run_dir = fork_run(run_dir, args.run_dir, overwrite=args.overwrite)
         elif is_shipped(run_dir):

@@ -6,7 +6,7 @@ import pytest
 from paco.config import EnvConfig
 from paco.envs import BENCHMARKS, make_vector_env, resolve_task, short_name, step_success, task_list
 from paco.errors import PacoError
-from paco.evaluate import evaluate
+from paco.evaluate import evaluate_planned, plan_episodes
 
 
 def goals_over_episodes(goals: str, episodes: int = 4) -> list[np.ndarray]:
@@ -46,14 +46,15 @@ def test_episode_length_and_success_from_final_info():
 
 def test_evaluate_counts_success_at_any_step():
     env_cfg = EnvConfig(tasks=("reach-v3",), episode_length=150)
-    envs = make_vector_env(["reach-v3"], env_cfg, seed=0)
+    envs = make_vector_env(["reach-v3"], env_cfg, seed=0, planned=True)
+    plan = plan_episodes((0,), 2, "random")
 
     def towards_goal(obs):  # a scripted reacher: hand xyz is first in obs, goal xyz last
         move = np.clip((obs[:, -3:] - obs[:, :3]) * 30, -1, 1)
         return np.concatenate([move, np.zeros((len(obs), 1))], axis=1).astype(np.float32)
 
-    assert evaluate(towards_goal, envs, episodes=2, seed=0).tolist() == [1.0]
-    assert evaluate(lambda o: np.zeros((1, 4), np.float32), envs, 2, seed=0).tolist() == [0.0]
+    assert evaluate_planned(towards_goal, envs, plan).success.tolist() == [1.0]
+    assert evaluate_planned(lambda o: np.zeros((1, 4), np.float32), envs, plan).success.tolist() == [0.0]
     envs.close()
 
 
