@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from continual.options import SEARCHES, SEQUENCES, ExtendOptions, validate
+from continual.options import (
+    GROW_ALPHAS,
+    GROW_INITS,
+    SEARCHES,
+    SEQUENCES,
+    ExtendOptions,
+    validate,
+)
 from paco.counts import count
 from paco.errors import PacoError
 
@@ -49,6 +56,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"(default: {_DEFAULTS.grow_groups})")
     p.add_argument("--grow-steps", type=count, default=_DEFAULTS.grow_steps,
                    help=f"SAC env steps after growth (default: {_DEFAULTS.grow_steps})")
+    p.add_argument("--grow-init", choices=GROW_INITS, default=_DEFAULTS.grow_init,
+                   help="how the actor's new groups start: fresh (drawn as a new network's, as "
+                        "from scratch) or best (Φ at the best subspace point) "
+                        f"(default: {_DEFAULTS.grow_init})")
+    p.add_argument("--grow-alpha", choices=GROW_ALPHAS, default=_DEFAULTS.grow_alpha,
+                   help="the new task's temperature after growth: reset (init_alpha) or search "
+                        f"(where the search left it) (default: {_DEFAULTS.grow_alpha})")
+    p.add_argument("--search-patience", type=count, default=_DEFAULTS.search_patience,
+                   help="a gradient search still at success 0 after this many env steps gives "
+                        "up and leaves its unused steps to growth; 0 never gives up "
+                        f"(default: {_DEFAULTS.search_patience})")
     p.add_argument("--eval-every", type=count, default=_DEFAULTS.eval_every,
                    help=f"env steps between SAC evaluations (default: {_DEFAULTS.eval_every})")
     p.add_argument("--eval-episodes", type=count,
@@ -70,7 +88,9 @@ def run(args: argparse.Namespace) -> int:
 
     opts = validate(ExtendOptions(
         search=args.search, search_steps=args.search_steps, threshold=args.threshold,
-        grow_groups=args.grow_groups, grow_steps=args.grow_steps, eval_every=args.eval_every,
+        grow_groups=args.grow_groups, grow_steps=args.grow_steps, grow_init=args.grow_init,
+        grow_alpha=args.grow_alpha, search_patience=args.search_patience,
+        eval_every=args.eval_every,
         eval_episodes=args.eval_episodes, seed=args.seed, progress=not args.no_progress,
         tensorboard=not args.no_tensorboard,
     ))

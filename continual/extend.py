@@ -214,6 +214,7 @@ def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episode
             "updates": found.updates,
             "best": {**found.score.as_dict(), "w": found.w.tolist()},
             "diverged_at": found.diverged_at,
+            "gave_up_at": found.gave_up_at,
             **found.stats,
         },
         "growth": None,

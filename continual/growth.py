@@ -1,11 +1,13 @@
 """Growing Φ: new parameter groups in every compositional layer, with the old groups frozen.
 
 A grown layer holds the old K groups followed by the new ones. The old tasks get zeros in
-the new columns of W, so they compose the same weights. The actor's new groups start as the
-layer composed at the best subspace point w*, so a new task whose w is one-hot on a new group
-starts out acting as θ = Φ w* (exactly on the batched path, which composes with the same
-matmul; to float rounding on the one-sample acting path, which sums the groups one by one).
-The critic's new groups are the new task's own critic (`continual.sac.NewTaskCritic`).
+the new columns of W, so they compose the same weights. A new group is the matching layer
+of a source network composed at some w: the new task's own critic (`continual.sac.NewTaskCritic`)
+for the critic, and for the actor either a freshly drawn actor (``--grow-init fresh``) or Φ
+itself at the best subspace point w* (``--grow-init best``: a new task whose w is one-hot on
+the new group then starts out acting as θ = Φ w*, exactly on the batched path, which composes
+with the same matmul, and to float rounding on the one-sample acting path, which sums the
+groups one by one).
 
 Freezing part of a Parameter: a gradient hook zeroes the old groups' gradient, and the
 optimiser is a fresh Adam. Adam whose gradient has always been zero has zero moments, and its

@@ -8,6 +8,8 @@ from paco.config import MAX_GROUPS
 from paco.errors import PacoError
 
 SEARCHES = ("gradient", "cmaes")
+GROW_INITS = ("fresh", "best")
+GROW_ALPHAS = ("reset", "search")
 
 SEQUENCES: dict[str, tuple[str, ...]] = {
     # Continual World CW10, in its order.
@@ -33,7 +35,17 @@ class ExtendOptions:
     grow_groups: int = 1
     """New parameter groups per layer when the search fails; 0 never grows."""
     grow_steps: int = 100_000
-    """SAC env steps for the new groups after growth."""
+    """SAC env steps for the new groups after growth, plus any the search left unused."""
+    grow_init: str = "best"
+    """How the actor's new groups start: ``fresh`` (drawn as a new network's layers, so the
+    new task starts as from scratch) or ``best`` (Φ composed at the best subspace point, so it
+    starts acting as that point)."""
+    grow_alpha: str = "search"
+    """The new task's temperature after growth: ``reset`` (``init_alpha``, as from scratch) or
+    ``search`` (where the gradient search left it)."""
+    search_patience: int = 0
+    """A gradient search whose success is still 0 after this many env steps (candidates
+    included) gives up, and growth gets its unused steps; 0 never gives up early."""
     eval_every: int = 5_000
     """Env steps between SAC evaluations of the new task."""
     eval_episodes: int | None = None
@@ -52,6 +64,9 @@ def validate(o: ExtendOptions) -> ExtendOptions:
         (o.search_steps >= 0, "--search-steps must be >= 0"),
         (0 <= o.grow_groups <= MAX_GROUPS, f"--grow-groups must be in [0, {MAX_GROUPS}]"),
         (o.grow_steps >= 0, "--grow-steps must be >= 0"),
+        (o.grow_init in GROW_INITS, f"--grow-init must be one of {', '.join(GROW_INITS)}"),
+        (o.grow_alpha in GROW_ALPHAS, f"--grow-alpha must be one of {', '.join(GROW_ALPHAS)}"),
+        (o.search_patience >= 0, "--search-patience must be >= 0"),
         (o.eval_every >= 1, "--eval-every must be >= 1"),
         (o.eval_episodes is None or o.eval_episodes >= 1, "--eval-episodes must be >= 1"),
         (0 <= o.seed < 2**31, "--seed must be in [0, 2**31)"),

@@ -39,6 +39,11 @@ def auc(curve: Curve, budget: float) -> float:
     return area / budget
 
 
+def steps_to(curve: Curve, threshold: float) -> int | None:
+    """The first step at which the curve reaches ``threshold``; None if it never does."""
+    return next((int(x) for x, y in sorted(curve) if y >= threshold), None)
+
+
 def forward_transfer(curve: Curve, reference: Curve, budget: float) -> float | None:
     """(AUC - AUC_ref) / (1 - AUC_ref); None when the reference is perfect from the start."""
     ref = auc(reference, budget)

@@ -45,6 +45,8 @@ class SearchResult:
     extreme: int = 0
     learner: TaskLearner | None = None
     diverged_at: int | None = None
+    gave_up_at: int | None = None
+    """The step at which a gradient search stopped for ``search_patience``; None if it did not."""
     stats: dict[str, Any] = field(default_factory=dict)
 
     def improve(self, w: Tensor, score: Score) -> None:
@@ -109,6 +111,11 @@ def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, sc
         result.improve(w, score)
         evaluation(bar, f"search step {step}: success {score.success:.2f}, "
                         f"best {result.score.success:.2f}")
+        if 0 < opts.search_patience <= step and result.score.success == 0:
+            result.gave_up_at = step
+            phase(bar, f"search gave up at step {step}: success 0 everywhere so far "
+                       f"(--search-patience {opts.search_patience})")
+            return True
         return reaches(score.success, opts.threshold)
 
     result.steps = learner.run(view, opts.search_steps, opts.eval_every, evaluate, bar)

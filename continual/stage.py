@@ -11,6 +11,7 @@ Decisions:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -25,7 +26,7 @@ from continual.progress import evaluation, masked_note, phase
 from continual.sac import NewTaskCritic, TaskLearner, snapshot, task_view
 from continual.scoring import PointHook, Score, Scorer, curve_point, reaches
 from continual.search import SearchResult, search
-from paco.agent import MultiTaskSAC
+from paco.agent import Actor, MultiTaskSAC, build_network
 from paco.checkpoint import first_non_finite
 from paco.envs import ACTION_DIM, OBS_DIM
 
@@ -92,24 +93,33 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
     """Add the new groups, start w_new one-hot on the first of them, train with SAC with the
     old groups frozen, and keep the best evaluated point.
 
-    The actor's new groups start as Φ composed at the best subspace point (to float
-    rounding); the critic's are the new task's own critic, as the gradient search trained it,
-    or a fresh one (see `NewTaskCritic`)."""
+    The actor's new groups start as ``opts.grow_init`` says: freshly drawn, or Φ composed at
+    the best subspace point (to float rounding). The critic's are the new task's own critic,
+    as the gradient search trained it, or a fresh one (see `NewTaskCritic`). The temperature
+    restarts or continues as ``opts.grow_alpha`` says."""
     k, groups = agent.cfg.num_groups, opts.grow_groups
-    actor = grow(agent.actor, found.w, groups)
+    if opts.grow_init == "best":
+        actor = grow(agent.actor, found.w, groups)
+    else:  # a one-group actor drawn as the agent's was, used with the code [1]
+        one = replace(agent.cfg, num_groups=1)
+        fresh = Actor(build_network(one, 1, OBS_DIM, 2 * ACTION_DIM, "actor"), ACTION_DIM,
+                      one.std_transform)
+        actor = grow(agent.actor, torch.ones(1), groups, source=fresh)
     own = (found.critic or NewTaskCritic(agent.cfg)).critic  # one group, used with code [1]
     critic = grow(agent.critic, torch.ones(1), groups, source=own)
     w = torch.zeros(k + groups)
     w[k] = 1.0
-    view = task_view(agent.cfg, actor, critic, w, found.log_alpha)
+    log_alpha = found.log_alpha if opts.grow_alpha == "search" else math.log(agent.cfg.init_alpha)
+    view = task_view(agent.cfg, actor, critic, w, log_alpha)
     freeze_old_groups(view.actor, k)
     freeze_old_groups(view.critic, k)
 
+    steps = opts.grow_steps + (opts.search_steps - found.steps if found.gave_up_at else 0)
     start = scorer(view.actor, view.composition.detach())[0]
     out = GrowthResult(view, start, [curve_point(found.steps, start, w)], 0, 0)
     on_point("growth", out.curve[0])
     phase(bar, f"growth started: K {k} -> {k + groups}, success {start.success:.2f} at the start; "
-               f"SAC on the new groups for {opts.grow_steps} env steps")
+               f"SAC on the new groups for {steps} env steps")
     best_state = snapshot(view)
 
     def evaluate(step: int) -> bool:
@@ -127,10 +137,10 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
                         f"best {out.score.success:.2f}")
         return False
 
-    if opts.grow_steps:
+    if steps:
         learner = found.learner or make_learner()
         updates_before = learner.updates
-        out.steps = learner.run(view, opts.grow_steps, opts.eval_every, evaluate, bar)
+        out.steps = learner.run(view, steps, opts.eval_every, evaluate, bar)
         out.updates = learner.updates - updates_before
         out.stats = learner.log.summary()
     view.load_state_dict(best_state)

@@ -13,7 +13,7 @@ import torch
 import paco
 from continual.extend import action_drift
 from continual.growth import comp_layers, freeze_old_groups, grow
-from continual.report import auc, format_report, forward_transfer, reference_curve
+from continual.report import auc, format_report, forward_transfer, reference_curve, steps_to
 from continual.scoring import Score, Scorer, best_index, reaches
 from continual.search import _ranks
 from continual.stage import assemble
@@ -154,6 +154,52 @@ def test_growth_starts_at_best_point_and_adam_leaves_old_groups_alone(fused):
         assert not torch.equal(new.weight[2:], first)  # the new groups did train
 
 
+@pytest.mark.parametrize(("init", "alpha"), [("fresh", "reset"), ("best", "search")])
+def test_a_failing_search_gives_up_and_every_growth_recipe_keeps_old_actions(smoke, tmp_path,
+                                                                            init, alpha):
+    record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "200",
+                     "--search-patience", "60", "--eval-every", "60", "--threshold", "1",
+                     "--grow-steps", "60", "--grow-init", init, "--grow-alpha", alpha)
+    stage = record["stages"][0]
+    assert stage["decision"] == "grown"
+    # success 0 at the first evaluation past the patience: the search stops there, and
+    # growth gets the 140 steps it left on top of its own 60
+    assert stage["search"]["gave_up_at"] == stage["search"]["steps"] == 60
+    assert stage["growth"]["steps"] == 200 and stage["steps"] == 260
+    assert record["options"]["grow_init"] == init and record["options"]["grow_alpha"] == alpha
+    assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
+    old, new = _agent_state(smoke), _agent_state(tmp_path / "ext")
+    for name, tensor in _networks(old).items():
+        assert torch.equal(new[name][:2], tensor), name
+
+
+@pytest.mark.parametrize(("init", "alpha"), [("fresh", "reset"), ("best", "search")])
+def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_path, init,
+                                                                     alpha):
+    """With no growth steps, the new task's groups and α are where the recipe starts them."""
+    record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "60",
+                     "--search-patience", "60", "--eval-every", "60", "--threshold", "1",
+                     "--grow-steps", "0", "--grow-init", init, "--grow-alpha", alpha)
+    stage = record["stages"][0]
+    assert stage["search"]["updates"] > 0 and stage["growth"]["steps"] == 0
+    state, base = _agent_state(tmp_path / "ext"), paco.load(smoke).agent
+    w_best = torch.tensor(stage["search"]["best"]["w"])
+    log_alpha = float(state["log_alpha"][2])
+    if alpha == "reset":
+        assert log_alpha == 0.0  # log(init_alpha = 1)
+    else:
+        assert log_alpha != 0.0  # where the search's 11 updates left it
+    for i, layer in enumerate(comp_layers(base.actor)):
+        weight = state[f"actor.net.layers.{i}.weight"][2]
+        with torch.no_grad():
+            at_best = layer.compose(w_best[None])[0][0]
+        if init == "best":
+            assert torch.equal(weight, at_best)  # θ_new = Φ w*: function preserving
+        else:  # drawn as nn.Linear draws a new layer: U(±1/√fan_in), not Φ w*
+            assert not torch.allclose(weight, at_best)
+            assert weight.abs().max() <= 1 / weight.shape[0] ** 0.5
+
+
 def _reach_skill_checkpoint(path: Path) -> Path:
     """Two tasks whose first w is a hand-made reach controller (action = tanh(10·(goal −
     hand))), listed as reach-wall-v3; the second group is its negative, so the other
@@ -231,6 +277,13 @@ def test_scorer_replays_the_same_episodes_on_every_call():
     assert alone[0].ret == pytest.approx(first[1].ret, rel=1e-6)
     assert first[0].ret != first[1].ret  # the two w really act differently
     assert scorer.env_steps == (2 + 2 + 1) * 2 * 30
+
+
+def test_steps_to_threshold_is_the_first_point_at_or_above_it():
+    curve = [(10_000, 0.9), (0, 0.0), (5_000, 0.8), (15_000, 0.2)]  # unsorted on purpose
+    assert steps_to(curve, 0.8) == 5_000
+    assert steps_to(curve, 0.85) == 10_000
+    assert steps_to(curve, 0.95) is None
 
 
 def test_forward_transfer_is_the_normalised_area_between_curves(tmp_path):

@@ -1,0 +1,175 @@
+"""The growth study: how fast ``paco extend`` learns a new task that the subspace does not hold,
+with each growth recipe, against the same task learned from scratch.
+
+For each task it trains one from-scratch reference (a one-task ``paco train`` run with the
+extension's SAC settings: the one-hot MLP, batch 384 / 3 = 128, the base's preset), then runs
+``paco extend`` on the shipped base with each recipe and seed, on the same evaluation grid and
+budget (``--search-steps`` + ``--grow-steps`` = ``--steps``). It writes one CSV row per run and
+a markdown table (recipe × task: steps to first success ≥ 0.8, and forward transfer, mean ±
+std over seeds).
+
+Every run is a normal run folder under ``--runs``; a finished one is skipped, so an interrupted
+study continues where it stopped (an extension that did not finish is started again). Run from
+the repository root, one study at a time (each run uses one core)::
+
+    python results/growth/growth_study.py --tasks drawer-close-v3,plate-slide-v3 --seeds 0,1
+
+``--recipes`` picks among `RECIPES`; ``--dry-run`` prints the commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+from continual.report import Curve, forward_transfer, reference_curve, steps_to
+
+RECIPES: dict[str, list[str]] = {
+    # a fresh actor group and temperature, as from scratch; a failing search stops at 5k
+    "fresh": ["--grow-init", "fresh", "--grow-alpha", "reset", "--search-patience", "5000"],
+    # paco's growth before this study: start at Φ w*, keep the search's α, search it all
+    "best": ["--grow-init", "best", "--grow-alpha", "search", "--search-patience", "0"],
+    # the best point's start, but a fresh α and the early stop
+    "best-reset": ["--grow-init", "best", "--grow-alpha", "reset", "--search-patience", "5000"],
+}
+THRESHOLD = 0.8
+
+
+def run(cmd: list[str], log: Path, dry: bool) -> None:
+    print("$ " + " ".join(cmd), flush=True)
+    if dry:
+        return
+    with open(log, "w") as f:
+        if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode != 0:
+            sys.exit(f"failed: {' '.join(cmd)} (see {log})")
+
+
+def reference(task: str, seed: int, a: argparse.Namespace) -> Path:
+    """The from-scratch run of ``task``; trained (or continued) unless it is finished."""
+    folder = a.runs / f"ref-{task}-s{seed}"
+    metrics = folder / "metrics.csv"
+    if metrics.exists():
+        with open(metrics, newline="") as f:
+            if any(int(float(r["env_steps"])) >= a.steps for r in csv.DictReader(f)):
+                return folder
+    if (folder / "config.json").exists():
+        cmd = ["paco", "train", "--resume", str(folder), "--steps", str(a.steps), "--no-progress"]
+    else:
+        cmd = ["paco", "train", "--preset", a.preset, "--tasks", task, "--variant", "mtsac",
+               "--set", "agent.batch_size=128", "--steps", str(a.steps), "--eval-every",
+               str(a.eval_every), "--seed", str(seed), "--no-progress", "--no-tensorboard",
+               "--run-dir", str(folder)]
+    run(cmd, a.runs / f"ref-{task}-s{seed}.log", a.dry_run)
+    return folder
+
+
+def extension(task: str, recipe: str, seed: int, ref: Path, a: argparse.Namespace) -> Path:
+    """The extension of the base by ``task`` with ``recipe``; run unless it finished."""
+    folder = a.runs / f"{recipe}-{task}-s{seed}"
+    if (folder / "extension.json").exists():
+        return folder
+    shutil.rmtree(folder, ignore_errors=True)  # an extension that stopped part-way restarts
+    cmd = ["paco", "extend", "--checkpoint", a.base, "--new-task", task, "--seed", str(seed),
+           "--search-steps", str(a.search_steps), "--grow-steps", str(a.steps - a.search_steps),
+           "--eval-every", str(a.eval_every), "--reference", str(ref), "--out", str(folder),
+           "--no-progress", "--no-tensorboard", *RECIPES[recipe]]
+    run(cmd, a.runs / f"{recipe}-{task}-s{seed}.log", a.dry_run)
+    return folder
+
+
+def stage_curve(stage: dict) -> Curve:
+    growth = stage["growth"]["curve"] if stage["growth"] else []
+    return [(p["steps"], p["success"]) for p in stage["search"]["curve"] + growth]
+
+
+def row(task: str, recipe: str, seed: int, folder: Path, ref: Curve, budget: int) -> dict:
+    stage = json.loads((folder / "extension.json").read_text())["stages"][0]
+    curve = stage_curve(stage)
+    return {"task": task, "recipe": recipe, "seed": seed, "decision": stage["decision"],
+            "search_steps": stage["search"]["steps"],
+            "steps_to_0.8": steps_to(curve, THRESHOLD),
+            "scratch_steps_to_0.8": steps_to(ref, THRESHOLD),
+            "forward_transfer": forward_transfer(curve, ref, budget),
+            "final_success": curve[-1][1], "wall_time_s": stage["wall_time_s"]}
+
+
+def _mean_std(values: list[float]) -> str:
+    if not values:
+        return "n/a"
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{statistics.mean(values):.2f} ± {statistics.stdev(values):.2f}"
+
+
+def _steps(values: list[int | None]) -> str:
+    return ", ".join("never" if v is None else f"{v / 1000:g}k" for v in values)
+
+
+def table(rows: list[dict], tasks: list[str], recipes: list[str]) -> str:
+    """Recipe × task: steps to first ≥ 0.8 per seed (scratch in the header) and FT mean ± std."""
+    head = "| recipe | " + " | ".join(tasks) + " |"
+    lines = [head, "|" + "---|" * (len(tasks) + 1)]
+    scratch = {r["task"]: r["scratch_steps_to_0.8"] for r in rows}
+    lines.append("| from scratch (steps to 0.8) | "
+                 + " | ".join(_steps([scratch.get(t)]) if t in scratch else "" for t in tasks) + " |")
+    for recipe in recipes:
+        cells = []
+        for t in tasks:
+            mine = [r for r in rows if r["task"] == t and r["recipe"] == recipe]
+            fts = [r["forward_transfer"] for r in mine if r["forward_transfer"] is not None]
+            cells.append(f"{_steps([r['steps_to_0.8'] for r in mine])}; FT {_mean_std(fts)} "
+                         f"(n={len(mine)})" if mine else "")
+        lines.append(f"| {recipe} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tasks", required=True, help="comma-separated new tasks")
+    p.add_argument("--recipes", default="fresh,best", help=f"of {', '.join(RECIPES)}")
+    p.add_argument("--seeds", default="0,1", help="extension seeds")
+    p.add_argument("--reference-seed", type=int, default=0)
+    p.add_argument("--base", default="quick", help="checkpoint or shipped base to extend")
+    p.add_argument("--preset", default="quick", help="the base's preset, for the references")
+    p.add_argument("--steps", type=int, default=60_000, help="budget per task (env steps)")
+    p.add_argument("--search-steps", type=int, default=20_000)
+    p.add_argument("--eval-every", type=int, default=5_000)
+    p.add_argument("--runs", type=Path, default=Path("checkpoints/growth"))
+    p.add_argument("--out", type=Path, default=Path("results/growth"))
+    p.add_argument("--dry-run", action="store_true")
+    a = p.parse_args()
+    tasks, recipes = a.tasks.split(","), a.recipes.split(",")
+    seeds = [int(s) for s in a.seeds.split(",")]
+    if unknown := set(recipes) - set(RECIPES):
+        sys.exit(f"unknown recipe(s): {', '.join(sorted(unknown))}")
+    a.runs.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for seed in seeds:  # every task and recipe at the first seed before any at the next
+        for task in tasks:
+            ref_dir = reference(task, a.reference_seed, a)
+            for recipe in recipes:
+                folder = extension(task, recipe, seed, ref_dir, a)
+                if a.dry_run:
+                    continue
+                rows.append(row(task, recipe, seed, folder, reference_curve(ref_dir)[1], a.steps))
+                publish(rows, tasks, recipes, a.out)  # after each run: a long study shows as it goes
+
+
+def publish(rows: list[dict], tasks: list[str], recipes: list[str], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "study.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "study.md").write_text(table(rows, tasks, recipes) + "\n")
+    print(table(rows, tasks, recipes), flush=True)
+
+
+if __name__ == "__main__":
+    main()
