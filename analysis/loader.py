@@ -28,6 +28,7 @@ from paco.checkpoint import (
 from paco.config import TrainConfig, from_dict, variant_name
 from paco.envs import BENCHMARKS, short_name
 from paco.errors import PacoError
+from paco.nn import NETWORKS
 from paco.policy import Policy, load
 
 METHOD_NAMES = {
@@ -90,8 +91,9 @@ class Run:
 
     @property
     def num_groups(self) -> int | None:
-        """K; None for ``mtsac``, whose one-hot composition has no parameter groups."""
-        return None if self.config.agent.network == "onehot" else self.config.agent.num_groups
+        """K; None for a network with no parameter groups (W fixed, as ``mtsac``'s)."""
+        agent = self.config.agent
+        return agent.num_groups if NETWORKS[agent.network].learned_w else None
 
     @property
     def seed(self) -> int:

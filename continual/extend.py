@@ -44,6 +44,7 @@ from paco.envs import make_vector_env, resolve_tasks, short_name
 from paco.errors import PacoError
 from paco.evaluate import distinct_episodes, evaluate_planned, plan_episodes
 from paco.logger import RunLogger, run_logger
+from paco.nn import NETWORKS
 from paco.policy import agent_from_checkpoint, load_checkpoint
 from paco.run_folder import checkpoint_payload, run_record, seed_everything
 
@@ -72,7 +73,7 @@ def load_base(path: Path) -> Base:
         config = from_dict(ckpt["config"])
     except (KeyError, TypeError):
         raise PacoError(f"{file} has no readable config; it was not written by paco train") from None
-    if config.agent.network != "compositional":
+    if not NETWORKS[config.agent.network].learned_w:
         raise PacoError(f"{file} is a {config.agent.network} (mtsac) checkpoint, with no parameter "
                         "groups; paco extend needs a compositional one (variant paco, maskout or "
                         "vanilla)")

@@ -32,17 +32,12 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from paco.agent import (
-    MASKED_STREAK_WARNING,
-    Actor,
-    MultiTaskSAC,
-    TwinCritic,
-    build_network,
-)
+from paco.agent import MASKED_STREAK_WARNING, MultiTaskSAC, build_network
 from paco.buffer import TaskReplayBuffer
 from paco.config import AgentConfig, EnvConfig
 from paco.envs import ACTION_DIM, OBS_DIM, make_vector_env, true_next_obs
 from paco.fastpath import one_blas_thread
+from paco.nn import Actor, TwinCritic
 
 STAGE_EXTREME_LOSS = math.inf
 """ε in a stage's one-task view: only non-finite losses are masked (see the module doc)."""

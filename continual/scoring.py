@@ -16,10 +16,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from paco.agent import Actor
 from paco.config import EnvConfig
 from paco.envs import env_rng_state, make_vector_env, restore_env_rng_state
 from paco.evaluate import rollouts
+from paco.nn import Actor
 
 
 @dataclass(frozen=True, order=True)

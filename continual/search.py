@@ -23,8 +23,9 @@ from continual.options import ExtendOptions
 from continual.progress import evaluation, masked_note, phase
 from continual.sac import NewTaskCritic, TaskLearner, task_view
 from continual.scoring import PointHook, Score, Scorer, best_index, curve_point, reaches
-from paco.agent import Actor, MultiTaskSAC
+from paco.agent import MultiTaskSAC
 from paco.checkpoint import first_non_finite
+from paco.nn import Actor
 
 
 @dataclass

@@ -26,9 +26,10 @@ from continual.progress import evaluation, masked_note, phase
 from continual.sac import NewTaskCritic, TaskLearner, snapshot, task_view
 from continual.scoring import PointHook, Score, Scorer, curve_point, reaches
 from continual.search import SearchResult, search
-from paco.agent import Actor, MultiTaskSAC, build_network
+from paco.agent import MultiTaskSAC, build_network
 from paco.checkpoint import first_non_finite
 from paco.envs import ACTION_DIM, OBS_DIM
+from paco.nn import Actor
 
 
 @dataclass

@@ -22,12 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from paco.config import AgentConfig
 from paco.fastpath import NumpyActor, flush_subnormals, threads_for
-from paco.nn import NETWORKS, CompositionalLinear, GroupInit, actor_log_std, linear_layers
+from paco.nn import NETWORKS, Actor, CompositionalLinear, GroupInit, TwinCritic
 
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0
 """The bounds of every action dimension (the tanh-Gaussian's, and Meta-World's)."""
@@ -49,17 +48,18 @@ MASKED_STREAK_WARNING = 1000
 """Consecutive masked updates of a task after which `paco train` and `paco extend` warn that
 it is not learning."""
 def composition_width(cfg: AgentConfig, num_tasks: int) -> int:
-    """W's columns: K for a compositional network, T (the one-hot codes) for ``onehot``."""
-    return num_tasks if cfg.network == "onehot" else cfg.num_groups
+    """W's columns: K where the network learns W, else T (W is the identity: one-hot codes)."""
+    return cfg.num_groups if NETWORKS[cfg.network].learned_w else num_tasks
 
 
 def build_network(cfg: AgentConfig, num_tasks: int, in_dim: int, out_dim: int,
                   role: str) -> nn.Module:
     """The ``actor`` or a ``critic`` network of ``cfg.network`` (see `paco.nn.NETWORKS`),
     initialised per ``cfg.init``."""
-    net = NETWORKS[cfg.network](in_dim, list(cfg.hidden), out_dim, composition_width(cfg, num_tasks))
+    spec = NETWORKS[cfg.network]
+    net = spec.build(in_dim, list(cfg.hidden), out_dim, composition_width(cfg, num_tasks))
     if cfg.init == "official":
-        official_init(net, role)
+        official_init(spec.layers(net), role)
     return net
 
 
@@ -100,11 +100,11 @@ def _zero_bias(draw: Callable[[Tensor], None]) -> GroupInit:
     return init
 
 
-def official_init(net: nn.Module, role: str) -> None:
-    """Re-draw ``net`` (``actor`` or ``critic``) as the official code initialises it; each
-    compositional layer still draws one group and copies it K times (A.2.1)."""
+def official_init(layers: list[nn.Module], role: str) -> None:
+    """Re-draw a network's ``layers`` (of the ``actor`` or a ``critic``) as the official code
+    initialises them; each compositional layer still draws one group and copies it K times
+    (A.2.1)."""
     hidden, output = OFFICIAL_WEIGHTS[role]
-    layers = linear_layers(net)
     for i, layer in enumerate(layers):
         init = _zero_bias(output if i == len(layers) - 1 else hidden)
         if isinstance(layer, CompositionalLinear):
@@ -135,46 +135,6 @@ def initial_composition(num_tasks: int, num_groups: int, how: str) -> Tensor:
     if how == "normal":
         return noise
     return noise - noise.mean(1, keepdim=True) + 1 / num_groups
-
-
-class Actor(nn.Module):
-    """A tanh-Gaussian policy; ``net(obs, w)`` gives the mean and the raw log-std of each
-    action, which ``std_transform`` (see `actor_log_std`) turns into the log-std."""
-
-    def __init__(self, net: nn.Module, action_dim: int, std_transform: str) -> None:
-        super().__init__()
-        self.net = net
-        self.action_dim = action_dim
-        self.std_transform = std_transform
-
-    def forward(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-        mean, raw_log_std = self.net(obs, w).split(self.action_dim, dim=-1)
-        return mean, actor_log_std(raw_log_std, self.std_transform, torch.tanh)
-
-    def sample(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-        """A reparameterised action in [-1, 1] and its log-probability."""
-        mean, log_std = self(obs, w)
-        std = log_std.exp()
-        u = mean + std * torch.randn_like(mean)
-        action = torch.tanh(u)
-        log_prob = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        return action, log_prob
-
-    def deterministic(self, obs: Tensor, w: Tensor) -> Tensor:
-        return torch.tanh(self(obs, w)[0])
-
-
-class TwinCritic(nn.Module):
-    """Two Q-networks of the same shape; ``forward`` returns both, each ``(*lead, B)``."""
-
-    def __init__(self, q1: nn.Module, q2: nn.Module) -> None:
-        super().__init__()
-        self.q1, self.q2 = q1, q2
-
-    def forward(self, obs: Tensor, action: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-        x = torch.cat([obs, action], dim=-1)
-        return self.q1(x, w).squeeze(-1), self.q2(x, w).squeeze(-1)
 
 
 @contextlib.contextmanager
@@ -235,11 +195,11 @@ class MultiTaskSAC(nn.Module):
         self.critic = TwinCritic(net(cfg, num_tasks, critic_in, 1, "critic"),
                                  net(cfg, num_tasks, critic_in, 1, "critic"))
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        if cfg.network == "onehot":
-            self.register_buffer("composition", torch.eye(num_tasks))
-        else:
+        if NETWORKS[cfg.network].learned_w:
             self.composition = nn.Parameter(
                 initial_composition(num_tasks, cfg.num_groups, cfg.composition_init))
+        else:
+            self.register_buffer("composition", torch.eye(num_tasks))
         self.log_alpha = nn.Parameter(torch.full((num_tasks,), math.log(cfg.init_alpha)))
         self.register_buffer("extreme_counts", torch.zeros(num_tasks, dtype=torch.long))
         # Consecutive extreme updates per task, and the longest run since it was last read:
@@ -248,7 +208,11 @@ class MultiTaskSAC(nn.Module):
         self.register_buffer("extreme_streak", zeros, persistent=False)
         self.register_buffer("longest_extreme_streak", zeros.clone(), persistent=False)
         self.make_optimizers()
-        self.numpy_actor = NumpyActor(self)
+        self.numpy_actor = NumpyActor(self.actor_and_w, NETWORKS[cfg.network], obs_dim)
+
+    def actor_and_w(self) -> tuple[Actor, Tensor]:
+        """The actor and W as they are now (`NumpyActor` reads them; both can be replaced)."""
+        return self.actor, self.composition
 
     @property
     def masks_extremes(self) -> bool:

@@ -23,7 +23,6 @@ from typing import Any
 from paco.counts import count
 from paco.errors import PacoError
 
-NETWORK_NAMES = ("compositional", "onehot")
 EXTREME_LOSSES = ("mask_reset", "mask", "off")
 VARIANTS: dict[str, dict[str, str]] = {
     "paco": {"network": "compositional", "extreme_loss": "mask_reset"},
@@ -188,9 +187,10 @@ LEGACY: dict[str, Any] = {
     "agent.composition_init": "row_sum_one",
     "agent.composition_critic_weight": 1.0,
 }
-"""How paco trained before it followed the official code (issue 13), by dotted key. A config
-read back without one of these keys was made before it existed, so `from_dict` gives it this
-value; the ``quick`` and ``smoke`` presets keep all of them for now."""
+"""paco's own values of the settings where the official code differs, by dotted key: a saved
+config without one of these keys predates it, so `from_dict` gives it this value and the run
+loads as it was made. The ``quick`` and ``smoke`` presets use all of them (the history is in
+CHANGELOG.md)."""
 
 
 def _type_name(tp: Any) -> str:
@@ -420,9 +420,11 @@ def _attribute_docs(cls: type) -> dict[str, str]:
 
 def validate(config: TrainConfig) -> TrainConfig:
     """Reject values that cannot work, with one line naming the field."""
+    from paco.nn import NETWORKS  # torch: imported only once a config is checked
+
     a, e = config.agent, config.env
     checks = [
-        (a.network in NETWORK_NAMES, f"agent.network must be {' or '.join(NETWORK_NAMES)}"),
+        (a.network in NETWORKS, f"agent.network must be one of {', '.join(NETWORKS)}"),
         (a.extreme_loss in EXTREME_LOSSES,
          f"agent.extreme_loss must be one of {', '.join(EXTREME_LOSSES)}"),
         (e.goals in ("random", "fixed"), "env.goals must be random or fixed"),

@@ -4,8 +4,9 @@
 - `threads_for`: small CPU work runs on one thread (`SMALL_WORK`); `one_blas_thread` does the
   same for NumPy's bundled BLAS around the env loops.
 - `NumpyActor`: the actor's one-sample forward in NumPy, for acting on CPU. It checks itself
-  against the torch actor whenever the parameters change shape, so a network it does not
-  know (a layer norm added to `CompositionalMLP`, say) falls back to torch with a warning.
+  against the torch actor whenever the parameters change shape, so a network without a NumPy
+  forward in its `paco.nn.NetworkSpec`, or one that does not match it, acts in torch (with a
+  warning for the latter).
 - `GraphedUpdate`: the whole update replayed from one captured CUDA graph.
 """
 
@@ -13,19 +14,16 @@ from __future__ import annotations
 
 import contextlib
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 from threadpoolctl import ThreadpoolController
-from torch import Tensor, nn
+from torch import Tensor
 
-from paco.nn import CompositionalLinear, CompositionalMLP, OneHotMLP, actor_log_std, linear_layers
-
-if TYPE_CHECKING:
-    from paco.agent import MultiTaskSAC
+from paco.nn import Actor, NetworkSpec, actor_log_std
 
 SMALL_WORK = 1 << 25
 """Multiply-adds per layer (samples × widest layer²) up to which `MultiTaskSAC.act` and
@@ -97,67 +95,61 @@ def one_blas_thread() -> contextlib.AbstractContextManager[Any]:
     return controller.select(filepath=bundled).limit(limits=1)
 
 
-def _known_layout(net: nn.Module) -> bool:
-    """Whether ``net`` is exactly a network whose forward `NumpyActor` copies."""
-    if type(net) is CompositionalMLP:
-        return all(type(layer) is CompositionalLinear for layer in net.layers)
-    if type(net) is OneHotMLP:
-        return all(type(m) in (nn.Linear, nn.ReLU) for m in net.net)
-    return False
-
-
 class NumpyActor:
-    """The actor's forward for one sample per task in NumPy, on zero-copy views of the agent.
+    """The actor's forward for one sample per task in NumPy, on zero-copy views of its tensors.
 
     The trainer acts on T samples per env step. In torch that forward is mostly per-op
     dispatch, and the dispatch also evicts MuJoCo's working set from the core's caches: on
     the quick preset a torch act took 0.14 ms and made the env step after it 0.3 ms slower;
-    this takes 0.04 ms and the step barely slows (``paco bench --case collect``). It computes what
-    `CompositionalMLP` (one-sample path) or `OneHotMLP` and `Actor` compute. The views share
-    memory with the parameters, so in-place optimiser steps show at once; they are rebuilt
-    when a parameter tensor is replaced (as growing Φ does) or moved, and each rebuild checks
-    the copy against the torch actor (`matches_torch`).
+    this takes 0.04 ms and the step barely slows (``paco bench --case collect``). It computes
+    what the network's `NetworkSpec.numpy_forward` and `Actor` compute. ``parts()`` returns the
+    actor and W as they are now: the views share memory with them, so in-place optimiser
+    steps show at once; they are rebuilt when a tensor is replaced (as growing Φ does) or
+    moved, and each rebuild checks the copy against the torch actor (`matches_torch`).
     """
 
-    def __init__(self, agent: MultiTaskSAC) -> None:
-        self.agent = agent
+    def __init__(self, parts: Callable[[], tuple[Actor, Tensor]], spec: NetworkSpec,
+                 obs_dim: int) -> None:
+        self.parts = parts
+        self.spec = spec
+        self.obs_dim = obs_dim
         self._key: list[tuple[int, torch.Size]] = []
         self._views: list[np.ndarray] = []
         self._matches = False
 
     def _tensors(self) -> list[Tensor]:
-        tensors = [self.agent.composition]
-        for layer in linear_layers(self.agent.actor.net):
+        actor, w = self.parts()
+        tensors = [w]
+        for layer in self.spec.layers(actor.net):
             tensors += (layer.weight, layer.bias)
         return tensors
 
     def matches_torch(self) -> bool:
-        """Whether this copy computes the actor's forward: the network is one it knows and,
+        """Whether this copy computes the actor's forward: its network has a NumPy forward and,
         on a fixed probe input, its mean and log-std agree with torch's. Checked again when
-        the parameters are replaced; warns once each time it does not match."""
+        the tensors are replaced; warns once each time a NumPy forward does not match."""
         tensors = self._tensors()
         key = [(t.data_ptr(), t.shape) for t in tensors]
         if key != self._key:
             self._key = key
-            self._views = [t.detach().numpy() for t in tensors] if tensors[0].is_cpu else []
+            known = self.spec.numpy_forward is not None and tensors[0].is_cpu
+            self._views = [t.detach().numpy() for t in tensors] if known else []
             self._matches = bool(self._views) and self._parity()
             if self._views and not self._matches:
                 warnings.warn(f"paco.fastpath.NumpyActor does not compute this actor "
-                              f"({type(self.agent.actor.net).__name__}); acting runs in torch",
+                              f"({type(self.parts()[0].net).__name__}); acting runs in torch",
                               stacklevel=2)
         return self._matches
 
     def _parity(self) -> bool:
         """Compare with the torch actor on a probe made without any random draw."""
-        if not _known_layout(self.agent.actor.net):
-            return False
-        tasks, obs_dim = self.agent.num_tasks, self.agent.obs_dim
+        actor, w = self.parts()
+        tasks, obs_dim = w.shape[0], self.obs_dim
         probe = np.linspace(-1, 1, tasks * obs_dim, dtype=np.float32).reshape(tasks, obs_dim)
         try:
             mean, log_std = self._forward(probe)
             with torch.inference_mode():
-                t_mean, t_log_std = self.agent.actor(torch.from_numpy(probe)[:, None],
-                                                     self.agent.composition)
+                t_mean, t_log_std = actor(torch.from_numpy(probe)[:, None], w)
         except (ValueError, RuntimeError):  # shapes this copy cannot follow
             return False
         return (np.allclose(mean, t_mean[:, 0].numpy(), **PARITY_TOLERANCE)
@@ -172,17 +164,9 @@ class NumpyActor:
 
     def _forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         w, *params = self._views
-        layers = list(zip(params[0::2], params[1::2], strict=True))
-        compositional = isinstance(self.agent.actor.net, CompositionalMLP)
-        x = obs if compositional else np.concatenate([obs, w], axis=1)
-        for i, (weight, bias) in enumerate(layers):
-            if compositional:  # x V_k + b_k for every group k, mixed with the task's w
-                x = np.einsum("tk,kto->to", w, np.matmul(x, weight) + bias[:, None])
-            else:  # nn.Linear stores (out, in)
-                x = x @ weight.T + bias
-            if i < len(layers) - 1:
-                np.maximum(x, 0, out=x)
-        actor = self.agent.actor
+        assert self.spec.numpy_forward is not None
+        x = self.spec.numpy_forward(obs, w, list(zip(params[0::2], params[1::2], strict=True)))
+        actor = self.parts()[0]
         a = actor.action_dim
         return x[:, :a], actor_log_std(x[:, a:], actor.std_transform, np.tanh)
 
@@ -194,26 +178,28 @@ class NumpyActor:
 
 
 class GraphedUpdate:
-    """Opt-in: ``agent.update`` replayed from a captured CUDA graph, on static batch tensors.
+    """Opt-in: an update replayed from a captured CUDA graph, on static batch tensors.
 
-    One replay launches the whole update (critics, actor, α, W, target, resets) at once,
-    which is what a small-batch update on a GPU needs; the update has no host sync, so it
-    can be captured. ``__call__(batch)`` copies the batch into the static tensors and
-    replays; the returned statistics are static tensors too, overwritten by the next call.
-    The Adam optimisers are made ``capturable`` (step counts on the GPU), and capturing runs
+    ``update(batch)`` is the agent's update (`MultiTaskSAC.update`) and ``optimizers`` the
+    optimisers it steps. One replay launches the whole update (critics, actor, α, W, target,
+    resets) at once, which is what a small-batch update on a GPU needs; the update has no host
+    sync, so it can be captured. ``__call__(batch)`` copies the batch into the static tensors
+    and replays; the returned statistics are static tensors too, overwritten by the next call.
+    The optimisers are made ``capturable`` (step counts on the GPU), and capturing runs
     ``warmup`` real updates on the example batch first. No ``loss_scale``. With
     ``capture=False`` (any device) the same copy-in path calls the eager update, which is how
     the wrapper is tested without a GPU.
     """
 
-    def __init__(self, agent: MultiTaskSAC, example: dict[str, Tensor], capture: bool = True,
-                 warmup: int = 3) -> None:
-        self.agent = agent
+    def __init__(self, update: Callable[[dict[str, Tensor]], dict[str, Tensor]],
+                 optimizers: Iterable[torch.optim.Optimizer], example: dict[str, Tensor],
+                 capture: bool = True, warmup: int = 3) -> None:
+        self.update = update
         self.static = {k: v.clone() for k, v in example.items()}
         self.graph: torch.cuda.CUDAGraph | None = None
         if not capture:
             return
-        for opt in agent.optimizers().values():
+        for opt in optimizers:
             for group in opt.param_groups:
                 group["capturable"] = True
             for state in opt.state.values():
@@ -223,16 +209,16 @@ class GraphedUpdate:
         stream.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(stream):
             for _ in range(warmup):
-                agent.update(self.static)
+                update(self.static)
         torch.cuda.current_stream().wait_stream(stream)
         self.graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self.graph):
-            self.out = agent.update(self.static)
+            self.out = update(self.static)
 
     def __call__(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         for k, v in batch.items():
             self.static[k].copy_(v)
         if self.graph is None:
-            return self.agent.update(self.static)
+            return self.update(self.static)
         self.graph.replay()
         return self.out

@@ -9,17 +9,21 @@ K-fold, so the layer costs about what a plain Linear layer costs. One sample per
 goes through the K groups, one matrix-vector product per task and group, and the outputs are
 mixed.
 
-Every network here is a `TaskConditionedNetwork`, ``forward(x, w)``; `NETWORKS` names them
-for ``agent.network``, and a new one plugs in there.
+Every network here is a `TaskConditionedNetwork`, ``forward(x, w)``; `NETWORKS` declares each
+one for ``agent.network`` (how to build it, whether W is learned, its layers, its NumPy
+forward), and a new one plugs in there.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, Protocol
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -174,6 +178,46 @@ class OneHotMLP(nn.Module):
         return self.net(torch.cat([x, code], dim=-1))
 
 
+class Actor(nn.Module):
+    """A tanh-Gaussian policy; ``net(obs, w)`` gives the mean and the raw log-std of each
+    action, which ``std_transform`` (see `actor_log_std`) turns into the log-std."""
+
+    def __init__(self, net: nn.Module, action_dim: int, std_transform: str) -> None:
+        super().__init__()
+        self.net = net
+        self.action_dim = action_dim
+        self.std_transform = std_transform
+
+    def forward(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        mean, raw_log_std = self.net(obs, w).split(self.action_dim, dim=-1)
+        return mean, actor_log_std(raw_log_std, self.std_transform, torch.tanh)
+
+    def sample(self, obs: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        """A reparameterised action in [-1, 1] and its log-probability."""
+        mean, log_std = self(obs, w)
+        std = log_std.exp()
+        u = mean + std * torch.randn_like(mean)
+        action = torch.tanh(u)
+        log_prob = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return action, log_prob
+
+    def deterministic(self, obs: Tensor, w: Tensor) -> Tensor:
+        return torch.tanh(self(obs, w)[0])
+
+
+class TwinCritic(nn.Module):
+    """Two Q-networks of the same shape; ``forward`` returns both, each ``(*lead, B)``."""
+
+    def __init__(self, q1: nn.Module, q2: nn.Module) -> None:
+        super().__init__()
+        self.q1, self.q2 = q1, q2
+
+    def forward(self, obs: Tensor, action: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        x = torch.cat([obs, action], dim=-1)
+        return self.q1(x, w).squeeze(-1), self.q2(x, w).squeeze(-1)
+
+
 class TaskConditionedNetwork(Protocol):
     """What the actor and the critics need of a network: ``forward(x, w)`` maps inputs
     ``(*lead, B, in)`` and task vectors ``(*lead, W)`` to ``(*lead, B, out)``; W's width is
@@ -182,19 +226,58 @@ class TaskConditionedNetwork(Protocol):
     def __call__(self, x: Tensor, w: Tensor) -> Tensor: ...
 
 
-NETWORKS: dict[str, Callable[[int, list[int], int, int], Any]] = {
-    "compositional": CompositionalMLP,
-    "onehot": OneHotMLP,
+NumpyForward = Callable[[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]]], np.ndarray]
+"""A network's one-sample forward in NumPy: ``(x (T, in), w (T, W), [(weight, bias), ...])``
+to ``(T, out)``, on the layers as `NetworkSpec.layers` lists them."""
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """Everything paco needs to know about one kind of network (one entry of `NETWORKS`)."""
+
+    build: Callable[[int, list[int], int, int], nn.Module]
+    """``build(in, hidden, out, width of w)``; the result is a `TaskConditionedNetwork`."""
+    learned_w: bool
+    """True: W is a learned (T, K) table and w has width K = ``agent.num_groups`` (it can grow,
+    and ``paco extend`` and the W figures apply); False: W is the fixed (T, T) identity."""
+    layers: Callable[[nn.Module], list[nn.Module]]
+    """The network's Linear or `CompositionalLinear` layers, input to output (initialisation,
+    the NumPy actor, analysis)."""
+    numpy_forward: NumpyForward | None = None
+    """Its forward in NumPy for acting on CPU (`paco.fastpath.NumpyActor`), or None to act in
+    torch."""
+
+
+def _compositional_numpy(x: np.ndarray, w: np.ndarray,
+                         layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    for i, (weight, bias) in enumerate(layers):  # x V_k + b_k per group k, mixed with w
+        x = np.einsum("tk,kto->to", w, np.matmul(x, weight) + bias[:, None])
+        if i < len(layers) - 1:
+            np.maximum(x, 0, out=x)
+    return x
+
+
+def _onehot_numpy(x: np.ndarray, w: np.ndarray,
+                  layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    x = np.concatenate([x, w], axis=1)
+    for i, (weight, bias) in enumerate(layers):
+        x = x @ weight.T + bias  # nn.Linear stores (out, in)
+        if i < len(layers) - 1:
+            np.maximum(x, 0, out=x)
+    return x
+
+
+NETWORKS: dict[str, NetworkSpec] = {
+    "compositional": NetworkSpec(CompositionalMLP, learned_w=True,
+                                 layers=lambda net: list(net.layers),
+                                 numpy_forward=_compositional_numpy),
+    "onehot": NetworkSpec(OneHotMLP, learned_w=False,
+                          layers=lambda net: [m for m in net.net if isinstance(m, nn.Linear)],
+                          numpy_forward=_onehot_numpy),
 }
-"""``agent.network`` -> its class, built as ``cls(in, hidden, out, width of w)``. The width
-is K for ``compositional`` (W is learned) and T for ``onehot`` (W is the fixed identity)."""
-
-
-def linear_layers(net: nn.Module) -> list[nn.Module]:
-    """The Linear (or compositional) layers of a `CompositionalMLP` or `OneHotMLP`, in order."""
-    if isinstance(net, CompositionalMLP):
-        return list(net.layers)
-    return [m for m in net.net if isinstance(m, nn.Linear)]
+"""``agent.network`` -> its `NetworkSpec`. This table is the one place a network is declared:
+configs, the agent, the trainers, the loader and the fast path read it. A new network is
+one more entry (see the README's "Adding a network")."""
 
 
 def actor_log_std(raw: Any, transform: str, tanh: Callable[[Any], Any]) -> Any:

@@ -340,8 +340,8 @@ def read_best(run_dir: Path) -> dict[str, Any] | None:
 def weigh_resumed(run_dir: Path, ckpt: dict[str, Any], rows: list[dict[str, Any]],
                   best: dict[str, Any] | None) -> dict[str, Any] | None:
     """The best so far, once the resumed checkpoint's own evaluation (its metrics row, if it has
-    one) is weighed again: a kill between writing it and best.ckpt, or a run from before paco
-    kept a best, would otherwise lose it. A best as late or later stays as it is."""
+    one) is weighed again: a kill between writing it and best.ckpt, or a run folder without a
+    best.ckpt, would otherwise lose it. A best as late or later stays as it is."""
     steps = ckpt["env_steps"]
     if not rows or int(rows[-1]["env_steps"]) != steps:
         return best

@@ -40,6 +40,7 @@ from paco.evaluate import Rollouts, evaluate_planned, training_plan
 from paco.fastpath import one_blas_thread
 from paco.figures import composition_image
 from paco.logger import RunLogger, check_wandb, run_logger
+from paco.nn import NETWORKS
 from paco.policy import agent_from_checkpoint
 from paco.run_folder import (
     MetricsLog,
@@ -332,7 +333,7 @@ class _Trainer:
         self.mean_return: np.ndarray | None = None
         self.distinct: int | None = None
         self.curves = _Curves(self.logger, self.tasks, device,
-                              draws_w=config.agent.network != "onehot")  # onehot W: the identity
+                              draws_w=NETWORKS[config.agent.network].learned_w)
         self.clock = PhaseClock(sync=self.timings is not None and device.type == "cuda")
         self.projection = _Projection(config.total_steps)
         self.interval = _IntervalClock(self.clock, self.env_steps)

@@ -175,7 +175,8 @@ def grown_extension(base: Path, out: Path, task: str) -> list[float]:
     point's w."""
     rc = main(["extend", "--checkpoint", str(base), "--out", str(out), "--new-task", task,
                "--search-steps", "0", "--threshold", "1", "--grow-groups", "1",
-               "--grow-steps", "0", "--eval-episodes", "1", "--no-progress"])
+               "--grow-steps", "0", "--grow-init", "best", "--eval-episodes", "1",
+               "--no-progress"])
     assert rc == 0
     (stage,) = json.loads((out / "extension.json").read_text())["stages"]
     assert stage["decision"] == "grown"

@@ -143,7 +143,7 @@ def test_graphed_update_wrapper_without_capture_equals_update():
     """The --cuda-graph wrapper's copy-in path, run eagerly (no GPU needed)."""
     batches = [random_batch(T, 8, seed=s) for s in range(2)]
     a, b = make_agent("paco"), make_agent("paco")
-    graphed = GraphedUpdate(b, batches[0], capture=False)
+    graphed = GraphedUpdate(b.update, b.optimizers().values(), batches[0], capture=False)
     for batch in batches:
         torch.manual_seed(1)
         expected = a.update(batch)

@@ -220,7 +220,7 @@ def test_load_best_gives_the_best_checkpoints_actions(history):
 
 
 def test_best_on_a_run_without_one_or_on_a_file_is_one_line(history, tmp_path, capsys):
-    old = tmp_path / "old"  # as a run trained before paco kept a best checkpoint
+    old = tmp_path / "old"  # a run folder without a best checkpoint
     shutil.copytree(history, old)
     best_checkpoint(old).unlink()
     file = str(best_checkpoint(history))

@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
+from test_new_network import LayerNormCompositionalMLP  # what a researcher might write
 
 from paco.agent import MultiTaskSAC
 from paco.config import VARIANTS, apply_overrides, from_dict, preset, to_dict, variant_name
@@ -26,17 +26,6 @@ def observations() -> np.ndarray:
     return np.random.default_rng(0).normal(size=(T, 39)).astype(np.float32)
 
 
-class LayerNormMLP(CompositionalMLP):
-    """What a researcher might write: a layer norm after every hidden layer."""
-
-    def forward(self, x, w):
-        for i, layer in enumerate(self.layers):
-            x = layer(x, w)
-            if i < len(self.layers) - 1:
-                x = torch.relu(F.layer_norm(x, x.shape[-1:]))
-        return x
-
-
 @pytest.mark.parametrize("variant", ["paco", "mtsac"])
 def test_numpy_acting_is_used_where_it_matches(variant):
     agent = smoke_agent(**{"agent.variant": variant})
@@ -52,7 +41,7 @@ def test_numpy_acting_is_used_where_it_matches(variant):
 def test_a_new_network_class_falls_back_to_torch_with_a_warning():
     agent = smoke_agent()
     old = agent.actor.net
-    agent.actor.net = LayerNormMLP(39, [32, 32], 8, old.layers[0].num_groups)
+    agent.actor.net = LayerNormCompositionalMLP(39, [32, 32], 8, old.layers[0].num_groups)
     agent.actor.net.load_state_dict(old.state_dict())
     with pytest.warns(UserWarning, match="NumpyActor does not compute this actor"):
         actions = agent.explore(observations(), np.random.default_rng(5))
@@ -65,7 +54,7 @@ def test_a_new_network_class_falls_back_to_torch_with_a_warning():
 def test_an_edited_forward_of_the_known_class_is_caught_by_the_parity_check(monkeypatch):
     """Same class, new forward: the probe comparison, not the type check, catches it."""
     agent = smoke_agent()
-    monkeypatch.setattr(CompositionalMLP, "forward", LayerNormMLP.forward)
+    monkeypatch.setattr(CompositionalMLP, "forward", LayerNormCompositionalMLP.forward)
     with pytest.warns(UserWarning, match="NumpyActor does not compute"):
         actions = agent.explore(observations(), np.random.default_rng(5))
     np.testing.assert_array_equal(actions, agent._explore_in_torch(observations(),

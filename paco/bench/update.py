@@ -42,7 +42,7 @@ def bench_update(args: argparse.Namespace, device: torch.device) -> dict[str, An
         if args.cuda_graph:
             from paco.fastpath import GraphedUpdate
 
-            update = GraphedUpdate(agent, batches[0])
+            update = GraphedUpdate(agent.update, agent.optimizers().values(), batches[0])
         sides[variant] = cycling(update, batches)
     shape = {"tasks": t, "per_task_batch": per_task,
              "hidden": list(cfg.agent.hidden), "K": cfg.agent.num_groups}

@@ -1,8 +1,8 @@
-"""Issue 13: each setting where paco follows the official PaCo code, and its earlier value.
+"""The settings where paco follows the official PaCo code, and paco's own (`LEGACY`) values.
 
 Every key gets a short real check of what it controls; the presets are read; a run folder
-written by paco before these keys existed (tests/data/legacy-smoke) still loads, evaluates
-and resumes as the run it was.
+whose config lacks these keys (tests/data/legacy-smoke) still loads, evaluates and resumes as
+the run it was.
 """
 
 import copy
@@ -41,7 +41,7 @@ from paco.config import (
 from paco.envs import ACTION_DIM, OBS_DIM
 from paco.errors import PacoError
 from paco.fastpath import one_blas_thread
-from paco.nn import CLIPPED_LOG_STD_MAX, CLIPPED_LOG_STD_MIN, linear_layers
+from paco.nn import CLIPPED_LOG_STD_MAX, CLIPPED_LOG_STD_MIN, NETWORKS
 from paco.policy import agent_from_checkpoint
 from paco.run_folder import read_run_config
 from paco.train import train
@@ -59,10 +59,10 @@ OFFICIAL = {
     "agent.composition_init": "normal",  # TaskEncodingNetwork, last_kernel_initializer=None
     "agent.composition_critic_weight": 0.5,  # TD loss zero-padded on step 2 of 2, then averaged
 }
-"""The official code's value of every key issue 13 added (paco/examples/
+"""The official code's value of every key in `LEGACY` (paco/examples/
 metaworld_mt10_paco_conf.py and the PaCo_ALF fork of ALF)."""
 LEGACY_RUN = Path(__file__).parent / "data" / "legacy-smoke"
-"""A smoke run trained by paco before issue 13 (commit c754ef1; see tests/data/README.md)."""
+"""A smoke run whose config.json and checkpoint lack the `LEGACY` keys (tests/data/README.md)."""
 T = 3
 
 
@@ -131,7 +131,7 @@ def test_help_lists_and_documents_every_new_key(capsys):
 # ----------------------------------------------------------------------------- old runs
 
 def old_config_dict() -> dict:
-    """`to_dict` of a config as paco wrote it before issue 13: no new keys, α lr 3e-4."""
+    """`to_dict` of a config without the `LEGACY` keys, α lr 3e-4."""
     data = to_dict(TrainConfig())
     for key in OFFICIAL:
         section, _, name = key.rpartition(".")
@@ -164,7 +164,7 @@ def legacy_run(tmp_path):
 def test_a_run_from_before_the_keys_loads_evaluates_and_resumes(legacy_run, capsys):
     saved = json.loads((legacy_run / "config.json").read_text())["config"]
     assert "std_transform" not in saved["agent"] and "buffer_per_task" not in saved
-    assert "log" not in saved  # from before the training curves too
+    assert "log" not in saved  # it has no training-curve settings either
     config = read_run_config(legacy_run)
     assert {k: flat(config)[k] for k in LEGACY} == LEGACY
     assert config.log == LogConfig()
@@ -283,8 +283,8 @@ def test_composition_init_normal_and_row_sum_one():
 
 def test_official_init_draws_what_the_official_code_draws():
     agent = agent_with(hidden=(256, 256))
-    actor = linear_layers(agent.actor.net)
-    critics = [linear_layers(q) for q in (agent.critic.q1, agent.critic.q2)]
+    actor = NETWORKS["compositional"].layers(agent.actor.net)
+    critics = [NETWORKS["compositional"].layers(q) for q in (agent.critic.q1, agent.critic.q2)]
     for layer in actor + critics[0] + critics[1]:
         assert torch.equal(layer.bias, torch.zeros_like(layer.bias))
         for k in range(1, layer.num_groups):  # identical groups, A.2.1
@@ -308,7 +308,8 @@ def test_official_init_draws_what_the_official_code_draws():
 
 def test_torch_init_is_nn_linears_default():
     agent = agent_with(init="torch")
-    for layer in linear_layers(agent.actor.net) + linear_layers(agent.critic.q1):
+    layers = NETWORKS["compositional"].layers
+    for layer in layers(agent.actor.net) + layers(agent.critic.q1):
         bound = 1 / math.sqrt(layer.in_features)
         assert (layer.bias != 0).all() and layer.bias.abs().max() <= bound
         assert layer.weight.abs().max() <= bound
