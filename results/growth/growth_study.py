@@ -9,12 +9,16 @@ a markdown table (recipe × task: steps to first success ≥ 0.8, and forward tr
 std over seeds).
 
 Every run is a normal run folder under ``--runs``; a finished one is skipped, so an interrupted
-study continues where it stopped (an extension that did not finish is started again). Run from
-the repository root, one study at a time (each run uses one core)::
+study continues where it stopped (an extension that did not finish is started again). The
+records of each finished run (``config.json``, ``metrics.csv``, ``extension.json``; no
+checkpoint) are copied to ``--out``/runs, and a study on a fresh checkout takes them from
+there, so it continues across machines. Run from the repository root, one study at a time
+(each run uses one core)::
 
     python results/growth/growth_study.py --tasks drawer-close-v3,plate-slide-v3 --seeds 0,1
 
-``--recipes`` picks among `RECIPES`; ``--dry-run`` prints the commands.
+``--recipes`` picks among `RECIPES`; ``--dry-run`` prints the commands; ``--report-only``
+runs nothing and reports (and keeps the records of) the runs that have finished.
 """
 
 from __future__ import annotations
@@ -41,22 +45,50 @@ RECIPES: dict[str, list[str]] = {
 THRESHOLD = 0.8
 
 
-def run(cmd: list[str], log: Path, dry: bool) -> None:
+class NotRun(Exception):
+    """A run that ``--report-only`` would have had to start."""
+
+
+def run(cmd: list[str], log: Path, a: argparse.Namespace) -> None:
+    if a.report_only:
+        raise NotRun
     print("$ " + " ".join(cmd), flush=True)
-    if dry:
+    if a.dry_run:
         return
     with open(log, "w") as f:
         if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode != 0:
             sys.exit(f"failed: {' '.join(cmd)} (see {log})")
 
 
+RECORDS = ("config.json", "metrics.csv", "extension.json")
+"""What a finished run keeps in ``--out``/runs: enough to report it, and to skip it."""
+
+
+def keep_records(folder: Path, a: argparse.Namespace) -> None:
+    """Copy a finished run's records to ``--out``/runs (the study's memory across machines)."""
+    kept = a.out / "runs" / folder.name
+    kept.mkdir(parents=True, exist_ok=True)
+    for name in RECORDS:
+        if (folder / name).exists():
+            shutil.copy2(folder / name, kept / name)
+
+
+def restore_records(folder: Path, a: argparse.Namespace) -> None:
+    """Bring back the records of a run finished on another machine, if ``--runs`` lacks it."""
+    kept = a.out / "runs" / folder.name
+    if kept.is_dir() and not folder.exists():
+        shutil.copytree(kept, folder)
+
+
 def reference(task: str, seed: int, a: argparse.Namespace) -> Path:
     """The from-scratch run of ``task``; trained (or continued) unless it is finished."""
     folder = a.runs / f"ref-{task}-s{seed}"
+    restore_records(folder, a)
     metrics = folder / "metrics.csv"
     if metrics.exists():
         with open(metrics, newline="") as f:
             if any(int(float(r["env_steps"])) >= a.steps for r in csv.DictReader(f)):
+                keep_records(folder, a)
                 return folder
     if (folder / "config.json").exists():
         cmd = ["paco", "train", "--resume", str(folder), "--steps", str(a.steps), "--no-progress"]
@@ -65,13 +97,16 @@ def reference(task: str, seed: int, a: argparse.Namespace) -> Path:
                "--set", "agent.batch_size=128", "--steps", str(a.steps), "--eval-every",
                str(a.eval_every), "--seed", str(seed), "--no-progress", "--no-tensorboard",
                "--run-dir", str(folder)]
-    run(cmd, a.runs / f"ref-{task}-s{seed}.log", a.dry_run)
+    run(cmd, a.runs / f"ref-{task}-s{seed}.log", a)
+    if not a.dry_run:
+        keep_records(folder, a)
     return folder
 
 
 def extension(task: str, recipe: str, seed: int, ref: Path, a: argparse.Namespace) -> Path:
     """The extension of the base by ``task`` with ``recipe``; run unless it finished."""
     folder = a.runs / f"{recipe}-{task}-s{seed}"
+    restore_records(folder, a)
     if (folder / "extension.json").exists():
         return folder
     shutil.rmtree(folder, ignore_errors=True)  # an extension that stopped part-way restarts
@@ -79,7 +114,9 @@ def extension(task: str, recipe: str, seed: int, ref: Path, a: argparse.Namespac
            "--search-steps", str(a.search_steps), "--grow-steps", str(a.steps - a.search_steps),
            "--eval-every", str(a.eval_every), "--reference", str(ref), "--out", str(folder),
            "--no-progress", "--no-tensorboard", *RECIPES[recipe]]
-    run(cmd, a.runs / f"{recipe}-{task}-s{seed}.log", a.dry_run)
+    run(cmd, a.runs / f"{recipe}-{task}-s{seed}.log", a)
+    if not a.dry_run:
+        keep_records(folder, a)
     return folder
 
 
@@ -143,6 +180,7 @@ def main() -> None:
     p.add_argument("--runs", type=Path, default=Path("checkpoints/growth"))
     p.add_argument("--out", type=Path, default=Path("results/growth"))
     p.add_argument("--dry-run", action="store_true")
+    p.add_argument("--report-only", action="store_true")
     a = p.parse_args()
     tasks, recipes = a.tasks.split(","), a.recipes.split(",")
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -152,11 +190,19 @@ def main() -> None:
     rows = []
     for seed in seeds:  # every task and recipe at the first seed before any at the next
         for task in tasks:
-            ref_dir = reference(task, a.reference_seed, a)
+            try:
+                ref_dir = reference(task, a.reference_seed, a)
+            except NotRun:
+                continue
             for recipe in recipes:
-                folder = extension(task, recipe, seed, ref_dir, a)
+                try:
+                    folder = extension(task, recipe, seed, ref_dir, a)
+                except NotRun:
+                    continue
                 if a.dry_run:
                     continue
+                if a.report_only:
+                    keep_records(folder, a)
                 rows.append(row(task, recipe, seed, folder, reference_curve(ref_dir)[1], a.steps))
                 publish(rows, tasks, recipes, a.out)  # after each run: a long study shows as it goes
 
