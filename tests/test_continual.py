@@ -154,9 +154,8 @@ def test_growth_starts_at_best_point_and_adam_leaves_old_groups_alone(fused):
         assert not torch.equal(new.weight[2:], first)  # the new groups did train
 
 
-@pytest.mark.parametrize(("init", "alpha"), [("fresh", "reset"), ("best", "search")])
-def test_a_failing_search_gives_up_and_every_growth_recipe_keeps_old_actions(smoke, tmp_path,
-                                                                            init, alpha):
+def test_a_failing_search_gives_up_and_growth_gets_its_steps(smoke, tmp_path):
+    init, alpha = "fresh", "reset"
     record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "200",
                      "--search-patience", "60", "--eval-every", "60", "--threshold", "1",
                      "--grow-steps", "60", "--grow-init", init, "--grow-alpha", alpha)
@@ -182,6 +181,7 @@ def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_
                      "--grow-steps", "0", "--grow-init", init, "--grow-alpha", alpha)
     stage = record["stages"][0]
     assert stage["search"]["updates"] > 0 and stage["growth"]["steps"] == 0
+    assert stage["old_tasks"]["max_abs_action_diff"] == 0.0  # under every recipe
     state, base = _agent_state(tmp_path / "ext"), paco.load(smoke).agent
     w_best = torch.tensor(stage["search"]["best"]["w"])
     log_alpha = float(state["log_alpha"][2])

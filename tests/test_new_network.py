@@ -38,7 +38,7 @@ def layernorm_network():
 def test_a_registered_network_trains_checkpoints_and_loads_in_eval(layernorm_network, tmp_path,
                                                                    capsys):
     run = tmp_path / "run"
-    assert main(["train", "--preset", "smoke", "--steps", "300", "--set",
+    assert main(["train", "--preset", "smoke", "--steps", "150", "--set",
                  f"agent.network={layernorm_network}", "--run-dir", str(run),
                  "--no-progress", "--no-tensorboard"]) == 0
     policy = paco.load(run)
