@@ -1,8 +1,10 @@
 """Meta-World 3 environments: task names, ``-v2`` aliases, vector envs with one env per task.
 
 Every vector env here has one sub-environment per task, in task order, so that a step yields
-one transition per task and tensors stay batched by task. Each sub-environment is made with
-``gym.make("Meta-World/MT1", env_name=...)``, whose 50 goals come from the run's seed.
+one transition per task and tensors stay batched by task. Each sub-environment is the env
+that ``gym.make("Meta-World/MT1", env_name=..., seed=...)`` makes, with the task's 50 goals
+from the run's seed; paco builds it the way that entry point does, but makes each task's goals
+once per process (`task_goals`), because making them resets a fresh env about 50 times.
 """
 
 from __future__ import annotations
@@ -11,11 +13,12 @@ import difflib
 import json
 import sys
 from collections.abc import Sequence
-from functools import partial
+from functools import lru_cache, partial
 
 import gymnasium as gym
-import metaworld  # noqa: F401  (registers the Meta-World/* environments)
+import metaworld
 import numpy as np
+from gymnasium.wrappers import OrderEnforcing, TimeLimit
 from metaworld import env_dict
 
 from paco.config import EnvConfig
@@ -65,21 +68,32 @@ def short_name(task: str) -> str:
     return task.rsplit("-v", 1)[0]
 
 
+@lru_cache(maxsize=256)
+def task_goals(task: str, seed: int) -> metaworld.MT1:
+    """Meta-World's MT1 benchmark of ``task``: its env class and its 50 goals drawn from
+    ``seed``. Drawing them resets a fresh env once per goal (2-4 s per task on a 2-core CPU),
+    so each (task, seed) is drawn once per process; the goals are immutable."""
+    return metaworld.MT1(task, seed=seed)
+
+
 def _make_task_env(task: str, env: EnvConfig, seed: int, render: bool = False,
                    planned: bool = False) -> gym.Env:
     kwargs = {}
     if render:
         kwargs = {"render_mode": "rgb_array", "camera_name": "corner"}
-    e = gym.make(
-        "Meta-World/MT1",
-        env_name=task,
+    benchmark = task_goals(task, seed)
+    # what gym.make("Meta-World/MT1", env_name=task, seed=seed, max_episode_steps=...,
+    # disable_env_checker=True) returns, step for step (tests/test_envs.py compares them)
+    inner = metaworld._init_each_env(
+        env_cls=benchmark.train_classes[task],
+        tasks=list(benchmark.train_tasks),
         seed=seed,
-        max_episode_steps=env.episode_length,
+        num_tasks=1,
         reward_function_version=env.reward_version,
         terminate_on_success=False,
-        disable_env_checker=True,
         **kwargs,
     )
+    e = TimeLimit(OrderEnforcing(inner), max_episode_steps=env.episode_length)
     if env.goals == "fixed":
         # MT10-fixed: the first of the task's 50 seeded goals, for the whole run.
         e.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)

@@ -1,10 +1,20 @@
 """Meta-World settings: goal settings, success counting, task lists (real environments)."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
 from paco.config import EnvConfig
-from paco.envs import BENCHMARKS, make_vector_env, resolve_task, short_name, step_success, task_list
+from paco.envs import (
+    BENCHMARKS,
+    _make_task_env,
+    make_vector_env,
+    resolve_task,
+    short_name,
+    step_success,
+    task_goals,
+    task_list,
+)
 from paco.errors import PacoError
 from paco.evaluate import evaluate_planned, plan_episodes
 
@@ -20,6 +30,33 @@ def goals_over_episodes(goals: str, episodes: int = 4) -> list[np.ndarray]:
             obs, *_ = envs.step(np.zeros((1, 4)))
     envs.close()
     return seen
+
+
+@pytest.mark.parametrize("goals", ["random", "fixed"])
+def test_paco_builds_the_env_that_gym_make_builds(goals):
+    """Step for step the env of Meta-World's own entry point, over episodes and resets, and
+    the goals are drawn once per (task, seed)."""
+    env_cfg = EnvConfig(tasks=("door-close-v3",), goals=goals, episode_length=40)
+    ours = _make_task_env("door-close-v3", env_cfg, seed=7)
+    theirs = gym.make("Meta-World/MT1", env_name="door-close-v3", seed=7, max_episode_steps=40,
+                      reward_function_version="v2", terminate_on_success=False,
+                      disable_env_checker=True)
+    if goals == "fixed":
+        theirs.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+        theirs.unwrapped.set_task(theirs.get_wrapper_attr("tasks")[0])
+    actions = np.random.default_rng(0).uniform(-1, 1, (130, 4)).astype(np.float32)
+    trajectories = []
+    for env in (ours, theirs):
+        obs, _ = env.reset(seed=11)
+        steps = [obs]
+        for a in actions:
+            obs, r, term, trunc, info = env.step(a)
+            steps.append(np.concatenate([obs, [r, term, trunc, info["success"]]]))
+            if term or trunc:
+                steps.append(env.reset()[0])
+        trajectories.append(np.concatenate(steps))
+    np.testing.assert_array_equal(*trajectories)
+    assert task_goals("door-close-v3", 7) is task_goals("door-close-v3", 7)
 
 
 def test_fixed_goals_stay_and_random_goals_change():
