@@ -43,6 +43,9 @@ class ExtendOptions:
     grow_alpha: str = "search"
     """The new task's temperature after growth: ``reset`` (``init_alpha``, as from scratch) or
     ``search`` (where the gradient search left it)."""
+    grow_learns_w: bool = True
+    """Whether w_new keeps learning after growth (it can then mix the frozen old groups into
+    the new task's actor and critic); False keeps it one-hot on the new groups."""
     search_patience: int = 0
     """A gradient search whose success is still 0 after this many env steps (candidates
     included) gives up, and growth gets its unused steps; 0 never gives up early."""

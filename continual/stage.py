@@ -114,6 +114,9 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
     view = task_view(agent.cfg, actor, critic, w, log_alpha)
     freeze_old_groups(view.actor, k)
     freeze_old_groups(view.critic, k)
+    if not opts.grow_learns_w:  # w_new stays one-hot: the new groups alone, as from scratch
+        view.composition.requires_grad_(False)
+        view.make_optimizers()
 
     steps = opts.grow_steps + (opts.search_steps - found.steps if found.gave_up_at else 0)
     start = scorer(view.actor, view.composition.detach())[0]

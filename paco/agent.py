@@ -488,7 +488,7 @@ class MultiTaskSAC(nn.Module):
         reset = (extreme & (healthy.sum() > 0))[:, None]
         w = self.composition
         w.copy_(torch.where(reset, mix @ w, w))
-        state = self.composition_opt.state.get(w, {})
+        state = self.composition_opt.state.get(w, {}) if self.composition_opt else {}  # W fixed
         if "exp_avg" in state:
             state["exp_avg"].masked_fill_(reset, 0.0)
             v = state["exp_avg_sq"]

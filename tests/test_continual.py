@@ -158,7 +158,8 @@ def test_a_failing_search_gives_up_and_growth_gets_its_steps(smoke, tmp_path):
     init, alpha = "fresh", "reset"
     record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "200",
                      "--search-patience", "60", "--eval-every", "60", "--threshold", "1",
-                     "--grow-steps", "60", "--grow-init", init, "--grow-alpha", alpha)
+                     "--grow-steps", "60", "--grow-init", init, "--grow-alpha", alpha,
+                     "--grow-fixed-w")
     stage = record["stages"][0]
     assert stage["decision"] == "grown"
     # success 0 at the first evaluation past the patience: the search stops there, and
@@ -166,6 +167,9 @@ def test_a_failing_search_gives_up_and_growth_gets_its_steps(smoke, tmp_path):
     assert stage["search"]["gave_up_at"] == stage["search"]["steps"] == 60
     assert stage["growth"]["steps"] == 200 and stage["steps"] == 260
     assert record["options"]["grow_init"] == init and record["options"]["grow_alpha"] == alpha
+    # --grow-fixed-w: 140 updates later w_new is still one-hot on the new group
+    assert all(p["w"] == [0.0, 0.0, 1.0] for p in stage["growth"]["curve"])
+    assert _agent_state(tmp_path / "ext")["composition"][2].tolist() == [0.0, 0.0, 1.0]
     assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
     old, new = _agent_state(smoke), _agent_state(tmp_path / "ext")
     for name, tensor in _networks(old).items():

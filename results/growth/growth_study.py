@@ -39,6 +39,9 @@ RECIPES: dict[str, list[str]] = {
     "fresh": ["--grow-init", "fresh", "--grow-alpha", "reset", "--search-patience", "5000"],
     # paco's growth before this study: start at Φ w*, keep the search's α, search it all
     "best": ["--grow-init", "best", "--grow-alpha", "search", "--search-patience", "0"],
+    # as fresh, and w_new stays one-hot: the new groups alone learn, as a network from scratch
+    "fresh-fixed-w": ["--grow-init", "fresh", "--grow-alpha", "reset", "--search-patience", "5000",
+                      "--grow-fixed-w"],
     # the best point's start, but a fresh α and the early stop
     "best-reset": ["--grow-init", "best", "--grow-alpha", "reset", "--search-patience", "5000"],
 }
