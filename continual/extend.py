@@ -33,11 +33,14 @@ from paco.agent import MultiTaskSAC
 from paco.checkpoint import (
     CONFIG_FILE,
     EXTENSION_FILE,
+    agent_from_checkpoint,
     atomic_write_json,
-    checkpoint_name,
-    run_checkpoints,
+    checkpoint_dir,
+    checkpoint_payload,
+    load_checkpoint,
     run_dir_of,
-    save_checkpoint,
+    save_step_checkpoint,
+    seed_everything,
 )
 from paco.config import EVAL_SEED, LogConfig, TrainConfig, from_dict, replay_capacity
 from paco.envs import make_vector_env, resolve_tasks, short_name
@@ -45,8 +48,7 @@ from paco.errors import PacoError
 from paco.evaluate import distinct_episodes, evaluate_planned, plan_episodes
 from paco.logger import RunLogger, run_logger
 from paco.nn import NETWORKS
-from paco.policy import agent_from_checkpoint, load_checkpoint
-from paco.run_folder import checkpoint_payload, run_record, seed_everything
+from paco.run_folder import run_record
 
 SCORE_SEED = 2_000_003
 """Offset of the reset seed of the scoring episodes (kept apart from the success tables')."""
@@ -117,7 +119,7 @@ def prepare_out(out: Path, base: Base) -> None:
             raise PacoError(f"--out {out} is inside the checkpoint's run folder {run}; "
                             "paco extend never writes there")
     try:
-        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+        checkpoint_dir(out).mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise PacoError(f"cannot create --out {out}: {e.strerror}") from None
 
@@ -241,11 +243,7 @@ def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base: Ba
                record: dict[str, Any]) -> None:
     """Write the latest stage's checkpoint (replacing the previous one), config.json and
     extension.json."""
-    path = out / "checkpoints" / checkpoint_name(payload["env_steps"])
-    save_checkpoint(path, payload)
-    for old in run_checkpoints(out):
-        if old != path:
-            old.unlink()
+    path = save_step_checkpoint(out, payload, keep=1)
     atomic_write_json(out / CONFIG_FILE, run_record(config, list(config.env.tasks), "cpu") | {
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "extended_from": str(base.file),

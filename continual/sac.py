@@ -19,7 +19,6 @@ masked, and a diverged stage is caught at its next evaluation.
 
 from __future__ import annotations
 
-import copy
 import math
 import sys
 from collections import deque
@@ -32,12 +31,13 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from paco.agent import MASKED_STREAK_WARNING, MultiTaskSAC, build_network
+from paco.agent import MASKED_STREAK_WARNING, AgentParts, MultiTaskSAC, build_critic
 from paco.buffer import TaskReplayBuffer
 from paco.config import AgentConfig, EnvConfig
-from paco.envs import ACTION_DIM, OBS_DIM, make_vector_env, true_next_obs
+from paco.envs import ACTION_DIM, OBS_DIM, make_vector_env
 from paco.fastpath import one_blas_thread
-from paco.nn import Actor, TwinCritic
+from paco.nn import Actor
+from paco.replay_loop import ReplayLoop
 
 STAGE_EXTREME_LOSS = math.inf
 """ε in a stage's one-task view: only non-finite losses are masked (see the module doc)."""
@@ -60,8 +60,7 @@ class NewTaskCritic(nn.Module):
     def __init__(self, cfg: AgentConfig) -> None:
         super().__init__()
         one = replace(cfg, num_groups=1)  # drawn as the agent's critics are (``cfg.init``)
-        self.critic = TwinCritic(*(build_network(one, 1, OBS_DIM + ACTION_DIM, 1, "critic")
-                                   for _ in range(2)))
+        self.critic = build_critic(one, 1, OBS_DIM, ACTION_DIM)
 
     def forward(self, obs: Tensor, action: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         code = torch.ones(*w.shape[:-1], 1, dtype=w.dtype, device=w.device)
@@ -69,18 +68,13 @@ class NewTaskCritic(nn.Module):
 
 
 def task_view(cfg: AgentConfig, actor: Actor, critic: nn.Module, w: Tensor,
-              log_alpha: float) -> MultiTaskSAC:
-    """A one-task agent over ``actor`` and ``critic`` that starts at w (K,)."""
+              log_alpha: float, learns_w: bool = True) -> MultiTaskSAC:
+    """A one-task agent over ``actor`` and ``critic`` (trained as they are: what is frozen
+    stays frozen) that starts at w (K,); w learns only if ``learns_w``."""
     view_cfg = replace(cfg, num_groups=w.numel(), extreme_loss_threshold=STAGE_EXTREME_LOSS)
-    view = MultiTaskSAC(view_cfg, 1, OBS_DIM, ACTION_DIM)
-    view.actor = actor
-    view.critic = critic
-    view.critic_target = copy.deepcopy(critic).requires_grad_(False)
-    view.composition = nn.Parameter(w.detach().clone()[None])
-    with torch.no_grad():
-        view.log_alpha.fill_(log_alpha)
-    view.make_optimizers()
-    return view
+    parts = AgentParts(actor, critic, w.detach().clone()[None], torch.tensor([float(log_alpha)]),
+                       learns_w=learns_w)
+    return MultiTaskSAC(view_cfg, 1, OBS_DIM, ACTION_DIM, parts)
 
 
 @dataclass
@@ -132,9 +126,9 @@ class TaskLearner:
     def __init__(self, task: str, env: EnvConfig, env_seed: int, capacity: int, batch: int,
                  warmup: int, reset_seed: int) -> None:
         self.task = task
-        self.envs = make_vector_env([task], env, env_seed)
-        self.buffer = TaskReplayBuffer(1, capacity, OBS_DIM, ACTION_DIM)
-        self.obs, _ = self.envs.reset(seed=[reset_seed])
+        envs = make_vector_env([task], env, env_seed)
+        obs, _ = envs.reset(seed=[reset_seed])
+        self.loop = ReplayLoop(envs, TaskReplayBuffer(1, capacity, OBS_DIM, ACTION_DIM), obs)
         # a child stream: the env's own reset(seed=reset_seed) draws from the parent one
         self.rng = np.random.default_rng(np.random.SeedSequence(reset_seed).spawn(1)[0])
         self.batch = batch
@@ -143,13 +137,11 @@ class TaskLearner:
         self.log = UpdateLog(task)
 
     def step(self, view: MultiTaskSAC) -> None:
-        action = view.explore(self.obs, self.rng)
-        next_obs, reward, terminated, _, info = self.envs.step(action)
-        self.buffer.add(obs=self.obs, action=action, reward=reward,
-                        next_obs=true_next_obs(next_obs, info), done=terminated)
-        self.obs = next_obs
-        if self.buffer.size >= self.warmup:
-            self.log.add(view.update(self.buffer.sample(self.batch)))
+        """Act with the view's stochastic policy, store, and update once the buffer holds
+        ``warmup`` transitions: `paco train`'s step (`ReplayLoop`) on one task."""
+        self.loop.collect(view.explore(self.loop.obs, self.rng))
+        if self.loop.buffer.size >= self.warmup:
+            self.log.add(self.loop.learn(view, self.batch))
             self.updates += 1
 
     def run(self, view: MultiTaskSAC, steps: int, eval_every: int,
@@ -166,7 +158,7 @@ class TaskLearner:
         return steps
 
     def close(self) -> None:
-        self.envs.close()
+        self.loop.envs.close()
 
 
 def snapshot(module: nn.Module) -> dict[str, Tensor]:

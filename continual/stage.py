@@ -11,6 +11,7 @@ Decisions:
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -26,10 +27,9 @@ from continual.progress import evaluation, masked_note, phase
 from continual.sac import NewTaskCritic, TaskLearner, snapshot, task_view
 from continual.scoring import PointHook, Score, Scorer, curve_point, reaches
 from continual.search import SearchResult, search
-from paco.agent import MultiTaskSAC, build_network
+from paco.agent import AgentParts, MultiTaskSAC, build_actor
 from paco.checkpoint import first_non_finite
 from paco.envs import ACTION_DIM, OBS_DIM
-from paco.nn import Actor
 
 
 @dataclass
@@ -102,21 +102,17 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
     if opts.grow_init == "best":
         actor = grow(agent.actor, found.w, groups)
     else:  # a one-group actor drawn as the agent's was, used with the code [1]
-        one = replace(agent.cfg, num_groups=1)
-        fresh = Actor(build_network(one, 1, OBS_DIM, 2 * ACTION_DIM, "actor"), ACTION_DIM,
-                      one.std_transform)
+        fresh = build_actor(replace(agent.cfg, num_groups=1), 1, OBS_DIM, ACTION_DIM)
         actor = grow(agent.actor, torch.ones(1), groups, source=fresh)
     own = (found.critic or NewTaskCritic(agent.cfg)).critic  # one group, used with code [1]
     critic = grow(agent.critic, torch.ones(1), groups, source=own)
     w = torch.zeros(k + groups)
     w[k] = 1.0
     log_alpha = found.log_alpha if opts.grow_alpha == "search" else math.log(agent.cfg.init_alpha)
-    view = task_view(agent.cfg, actor, critic, w, log_alpha)
-    freeze_old_groups(view.actor, k)
-    freeze_old_groups(view.critic, k)
-    if not opts.grow_learns_w:  # w_new stays one-hot: the new groups alone, as from scratch
-        view.composition.requires_grad_(False)
-        view.make_optimizers()
+    freeze_old_groups(actor, k)
+    freeze_old_groups(critic, k)
+    # with grow_learns_w off, w_new stays one-hot: the new groups alone learn, as from scratch
+    view = task_view(agent.cfg, actor, critic, w, log_alpha, learns_w=opts.grow_learns_w)
 
     steps = opts.grow_steps + (opts.search_steps - found.steps if found.gave_up_at else 0)
     start = scorer(view.actor, view.composition.detach())[0]
@@ -157,17 +153,24 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
 def assemble(agent: MultiTaskSAC, actor: nn.Module, critic: nn.Module, target: nn.Module,
              w: Tensor, log_alpha: float, extreme: int) -> MultiTaskSAC:
     """The agent for the old tasks plus one: W gets zero columns for the new groups (old
-    tasks) and the row w (new task)."""
+    tasks) and the row w (new task). Its networks are copies of the ones given, every
+    parameter trainable (a later stage or ``paco train`` decides what learns)."""
     k_new = w.numel()
     old_w = agent.composition.detach()
-    cfg = replace(agent.cfg, num_groups=k_new)
-    new = MultiTaskSAC(cfg, agent.num_tasks + 1, OBS_DIM, ACTION_DIM)
-    state = {f"actor.{n}": v for n, v in actor.state_dict().items()}
-    state |= {f"critic.{n}": v for n, v in critic.state_dict().items()}
-    state |= {f"critic_target.{n}": v for n, v in target.state_dict().items()}
     pad = torch.zeros(old_w.shape[0], k_new - old_w.shape[1])
-    state["composition"] = torch.cat([torch.cat([old_w, pad], 1), w[None]])
-    state["log_alpha"] = torch.cat([agent.log_alpha.detach(), torch.tensor([log_alpha])])
-    state["extreme_counts"] = torch.cat([agent.extreme_counts, torch.tensor([extreme])])
-    new.load_state_dict(state)
-    return new
+    parts = AgentParts(
+        actor=_trainable_copy(actor),
+        critic=_trainable_copy(critic),
+        critic_target=copy.deepcopy(target),
+        composition=torch.cat([torch.cat([old_w, pad], 1), w.detach()[None]]),
+        log_alpha=torch.cat([agent.log_alpha.detach(), torch.tensor([log_alpha])]),
+        extreme_counts=torch.cat([agent.extreme_counts, torch.tensor([extreme])]),
+    )
+    cfg = replace(agent.cfg, num_groups=k_new)
+    return MultiTaskSAC(cfg, agent.num_tasks + 1, OBS_DIM, ACTION_DIM, parts)
+
+
+def _trainable_copy(module: nn.Module) -> nn.Module:
+    """A copy of ``module`` with every parameter requiring grad, and none of its gradient
+    hooks (the freezing of old groups is a stage's, not the agent's)."""
+    return copy.deepcopy(module).requires_grad_(True)

@@ -178,30 +178,77 @@ class TDErrors:
     """(T,) mean of (Q1 + Q2) / 2, detached."""
 
 
+@dataclass
+class AgentParts:
+    """What an agent is made of: the actor, the twin critic (and its target, by default a
+    copy of it), W (T × K), the temperatures as log α (T,), and the extreme-loss counts.
+
+    `paco extend` builds its agents from parts: a one-task view over frozen or grown
+    networks, and the extended agent after a stage. The agent's optimisers cover the
+    parameters that require grad, and W only if ``learns_w``.
+    """
+
+    actor: Actor
+    critic: nn.Module
+    composition: Tensor
+    log_alpha: Tensor
+    critic_target: nn.Module | None = None
+    learns_w: bool = True
+    extreme_counts: Tensor | None = None
+
+
+def build_actor(cfg: AgentConfig, num_tasks: int, obs_dim: int, action_dim: int) -> Actor:
+    """A new actor, drawn as ``cfg`` says (``cfg.init``)."""
+    return Actor(build_network(cfg, num_tasks, obs_dim, 2 * action_dim, "actor"), action_dim,
+                 cfg.std_transform)
+
+
+def build_critic(cfg: AgentConfig, num_tasks: int, obs_dim: int, action_dim: int) -> TwinCritic:
+    """A new twin critic, drawn as ``cfg`` says."""
+    critic_in = obs_dim + action_dim
+    return TwinCritic(build_network(cfg, num_tasks, critic_in, 1, "critic"),
+                      build_network(cfg, num_tasks, critic_in, 1, "critic"))
+
+
+def new_parts(cfg: AgentConfig, num_tasks: int, obs_dim: int, action_dim: int) -> AgentParts:
+    """The parts of a new agent: networks drawn as ``cfg`` says, W as
+    ``cfg.composition_init`` says (the identity for a one-hot network), α = ``init_alpha``."""
+    actor = build_actor(cfg, num_tasks, obs_dim, action_dim)
+    critic = build_critic(cfg, num_tasks, obs_dim, action_dim)
+    if NETWORKS[cfg.network].learned_w:
+        composition = initial_composition(num_tasks, cfg.num_groups, cfg.composition_init)
+    else:
+        composition = torch.eye(num_tasks)
+    return AgentParts(actor, critic, composition,
+                      torch.full((num_tasks,), math.log(cfg.init_alpha)))
+
+
 class MultiTaskSAC(nn.Module):
     """The agent: networks, composition table W, per-task temperatures, and the update."""
 
-    def __init__(self, cfg: AgentConfig, num_tasks: int, obs_dim: int, action_dim: int) -> None:
+    def __init__(self, cfg: AgentConfig, num_tasks: int, obs_dim: int, action_dim: int,
+                 parts: AgentParts | None = None) -> None:
+        """A new agent, drawn as ``cfg`` says, or one built from ``parts`` (`paco extend`)."""
         super().__init__()
         flush_subnormals()  # also in a thread other than the one that imported paco
         self.cfg = cfg
         self.num_tasks = num_tasks
         self.obs_dim = obs_dim
         self.target_entropy = target_entropy_of(cfg.target_entropy, action_dim)
-        net = build_network
-        self.actor = Actor(net(cfg, num_tasks, obs_dim, 2 * action_dim, "actor"), action_dim,
-                           cfg.std_transform)
-        critic_in = obs_dim + action_dim
-        self.critic = TwinCritic(net(cfg, num_tasks, critic_in, 1, "critic"),
-                                 net(cfg, num_tasks, critic_in, 1, "critic"))
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        parts = parts or new_parts(cfg, num_tasks, obs_dim, action_dim)
+        self.actor = parts.actor
+        self.critic = parts.critic
+        target = parts.critic_target
+        self.critic_target = (copy.deepcopy(parts.critic) if target is None
+                              else target).requires_grad_(False)
         if NETWORKS[cfg.network].learned_w:
-            self.composition = nn.Parameter(
-                initial_composition(num_tasks, cfg.num_groups, cfg.composition_init))
+            self.composition = nn.Parameter(parts.composition, requires_grad=parts.learns_w)
         else:
-            self.register_buffer("composition", torch.eye(num_tasks))
-        self.log_alpha = nn.Parameter(torch.full((num_tasks,), math.log(cfg.init_alpha)))
-        self.register_buffer("extreme_counts", torch.zeros(num_tasks, dtype=torch.long))
+            self.register_buffer("composition", parts.composition)
+        self.log_alpha = nn.Parameter(parts.log_alpha)
+        extreme = parts.extreme_counts
+        self.register_buffer("extreme_counts", torch.zeros(num_tasks, dtype=torch.long)
+                             if extreme is None else extreme)
         # Consecutive extreme updates per task, and the longest run since it was last read:
         # a task masked on every update learns nothing, and the trainers report it.
         zeros = torch.zeros(num_tasks, dtype=torch.long)
@@ -211,7 +258,7 @@ class MultiTaskSAC(nn.Module):
         self.numpy_actor = NumpyActor(self.actor_and_w, NETWORKS[cfg.network], obs_dim)
 
     def actor_and_w(self) -> tuple[Actor, Tensor]:
-        """The actor and W as they are now (`NumpyActor` reads them; both can be replaced)."""
+        """The actor and W as they are now (`NumpyActor` reads them)."""
         return self.actor, self.composition
 
     @property

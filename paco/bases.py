@@ -32,9 +32,9 @@ from paco.checkpoint import (
     SHIPPED_ROOT,
     atomic_write_bytes,
     atomic_write_json,
-    checkpoint_name,
+    newest_valid_checkpoint,
     run_checkpoints,
-    save_checkpoint,
+    save_step_checkpoint,
     shipped_base,
     shipped_bases,
 )
@@ -64,7 +64,7 @@ def ship(run_dir: Path, name: str, command: str, description: str,
     it as ``paco eval --episodes EPISODES`` does, and write its manifest. The old base, if
     any, is replaced only once the new one is complete."""
     from paco.policy import evaluate_policy, load
-    from paco.run_folder import copy_run_files, newest_valid_checkpoint
+    from paco.run_folder import copy_run_files
 
     if not name.replace("-", "").isalnum():
         raise PacoError(f"a base's name is letters, digits and dashes, not {name!r}")
@@ -74,8 +74,7 @@ def ship(run_dir: Path, name: str, command: str, description: str,
         raise PacoError(f"{run_dir} has no valid checkpoint to ship")
     staging = SHIPPED_ROOT / f".{name}.staging"
     shutil.rmtree(staging, ignore_errors=True)
-    file = staging / "checkpoints" / checkpoint_name(ckpt["env_steps"])
-    save_checkpoint(file, {k: v for k, v in ckpt.items() if k != "buffer"})
+    file = save_step_checkpoint(staging, {k: v for k, v in ckpt.items() if k != "buffer"})
     record = copy_run_files(run_dir, staging, ckpt["env_steps"])
 
     result = evaluate_policy(load(file), episodes, EVAL_SEED, init_noise)

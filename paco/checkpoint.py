@@ -1,27 +1,40 @@
-"""Checkpoint files and run folders: atomic writes, integrity checks, safe loading.
+"""A run's checkpoints, in one place: the file format, their names in a run folder, what a
+checkpoint holds, which one a command uses, saving (with the best so far), resuming, and
+rebuilding the agent from one.
 
 A checkpoint file is a magic line, the SHA-256 of the payload, and a ``torch.save`` payload of
 tensors and plain Python values. Loading checks the magic and the hash, then unpickles with
 ``weights_only=True``, so a crafted file cannot run code. Every write goes to a temporary file
 in the same folder and is renamed into place, so a crash never leaves a half-written file.
+
+In a run folder, ``checkpoints/step_<env steps>.ckpt`` are the newest `KEEP_CHECKPOINTS` step
+checkpoints and ``checkpoints/best.ckpt`` the one with the best evaluation so far. The rest of
+the folder (config.json, metrics.csv) is `paco.run_folder`'s.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
 import os
 import pickle
+import random
 import re
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from paco.agent import MultiTaskSAC
+from paco.config import TrainConfig, from_dict, to_dict
+from paco.envs import ACTION_DIM, ALL_TASKS, OBS_DIM
 from paco.errors import PacoError
+from paco.provenance import versions
 
 MAGIC = b"PACO-CHECKPOINT v1\n"
 SUFFIX = ".ckpt"
@@ -37,10 +50,16 @@ SHIPPED_ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
 each a run folder with a `MANIFEST_FILE`."""
 DEFAULT_BASE = "transfer"
 """The shipped base the commands use when the user has no run of their own."""
+CHECKPOINT_DIR = "checkpoints"
+"""The folder of a run folder that holds its checkpoints."""
 BEST_CHECKPOINT = "best.ckpt"
 """In a run's ``checkpoints/``: the checkpoint with the best mean evaluation success so far.
 Its name is not ``step_*``, so it is never counted among the newest checkpoints."""
+KEEP_CHECKPOINTS = 3
+"""How many step checkpoints a run keeps (the newest)."""
 
+
+# the file
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -123,19 +142,170 @@ class BrokenCheckpointError(PacoError):
     could not be read at all): its header, checksum or contents are wrong."""
 
 
+def first_non_finite(obj: Any, where: str = "payload") -> str | None:
+    """The dotted path of the first float tensor in ``obj`` holding NaN or Inf, else None."""
+    if isinstance(obj, torch.Tensor):
+        if obj.is_floating_point() and not bool(torch.isfinite(obj).all()):
+            return where
+        return None
+    if isinstance(obj, dict):
+        items = obj.items()
+    elif isinstance(obj, list | tuple):
+        items = enumerate(obj)
+    else:
+        return None
+    for k, v in items:
+        found = first_non_finite(v, f"{where}.{k}")
+        if found:
+            return found
+    return None
+
+
+# a run's checkpoint files
+
+def checkpoint_dir(run_dir: Path) -> Path:
+    """The folder of a run's checkpoints."""
+    return Path(run_dir) / CHECKPOINT_DIR
+
+
 def checkpoint_name(env_steps: int) -> str:
     return f"step_{env_steps:012d}{SUFFIX}"
 
 
+def step_checkpoint(run_dir: Path, env_steps: int) -> Path:
+    """Where a run keeps its checkpoint of step ``env_steps``."""
+    return checkpoint_dir(run_dir) / checkpoint_name(env_steps)
+
+
 def run_checkpoints(run_dir: Path) -> list[Path]:
-    """A run's checkpoint files, oldest first."""
-    return sorted((Path(run_dir) / "checkpoints").glob(f"step_*{SUFFIX}"))
+    """A run's step checkpoint files, oldest first."""
+    return sorted(checkpoint_dir(run_dir).glob(f"step_*{SUFFIX}"))
 
 
 def best_checkpoint(run_dir: Path) -> Path:
     """Where a run folder keeps its best checkpoint."""
-    return Path(run_dir) / "checkpoints" / BEST_CHECKPOINT
+    return checkpoint_dir(run_dir) / BEST_CHECKPOINT
 
+
+# what a checkpoint holds, and the random streams it carries
+
+def seed_everything(seed: int) -> np.random.Generator:
+    """Seed Python's and torch's streams, and return the run's NumPy generator: the streams
+    a checkpoint saves (`rng_state`) and a resume restores."""
+    random.seed(seed)
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def rng_state(np_rng: np.random.Generator) -> dict[str, Any]:
+    """Every random stream a resume must continue: torch's (the CUDA ones too, which draw the
+    batches and the update's noise on a GPU), NumPy's run generator and Python's."""
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": json.dumps(np_rng.bit_generator.state),
+        "python": json.dumps(random.getstate()),
+    }
+    if torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng(state: dict[str, Any], np_rng: np.random.Generator) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():  # a GPU run resumed on a GPU
+        for device, cuda_state in enumerate(state["cuda"][: torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(cuda_state, device)
+    np_rng.bit_generator.state = json.loads(state["numpy"])
+    py = json.loads(state["python"])
+    random.setstate((py[0], tuple(py[1]), py[2]))
+
+
+def checkpoint_payload(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], env_steps: int,
+                       updates: int, np_rng: np.random.Generator) -> dict[str, Any]:
+    """A checkpoint's contents, on CPU; ``paco train`` adds the buffer and env RNG to it."""
+    return {
+        "format": 1,
+        "tasks": list(tasks),
+        "config": to_dict(config),
+        "versions": versions(),
+        "env_steps": env_steps,
+        "updates": updates,
+        "agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
+        "optimizers": {k: to_cpu(o.state_dict()) for k, o in agent.optimizers().items()},
+        "rng": rng_state(np_rng),
+    }
+
+
+def to_cpu(obj: Any) -> Any:
+    """``obj`` with every tensor in it (in dicts, lists, tuples) copied to the CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(to_cpu(v) for v in obj)
+    return obj
+
+
+# saving into a run, and the best so far
+
+def save_step_checkpoint(run_dir: Path, payload: dict[str, Any],
+                         keep: int = KEEP_CHECKPOINTS) -> Path:
+    """Write ``checkpoints/step_<env steps>.ckpt``, then delete all but the newest ``keep``
+    step checkpoints; return the file written."""
+    path = step_checkpoint(run_dir, payload["env_steps"])
+    save_checkpoint(path, payload)
+    for old in run_checkpoints(run_dir)[:-keep]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def is_new_best(score: float, best: dict[str, Any] | None) -> bool:
+    """Whether an evaluation's mean success replaces ``best``, the record of the best so far
+    (None before the first); ties go to the later evaluation, the one trained longer."""
+    return best is None or score >= best["mean_success"]
+
+
+def save_best(run_dir: Path, payload: dict[str, Any], score: float) -> dict[str, Any]:
+    """Write ``checkpoints/best.ckpt`` from a step checkpoint's payload, with the score it was
+    chosen on; return that record. It leaves out the replay buffer: nothing resumes from it."""
+    record = {"mean_success": score, "env_steps": payload["env_steps"]}
+    body = {k: v for k, v in payload.items() if k != "buffer"}
+    save_checkpoint(best_checkpoint(run_dir), body | {"best": record})
+    return record
+
+
+def read_best(run_dir: Path) -> dict[str, Any] | None:
+    """The score a run's best.ckpt was chosen on (see `selection_of`), so a resumed run knows
+    the score to beat; None if it has none. A broken one is moved aside, and one that cannot
+    be read is skipped, with a one-line warning: the run goes on as if it had no best."""
+    path = best_checkpoint(run_dir)
+    if not path.exists():
+        return None
+    try:
+        record = selection_of(read_checkpoint(path), path)
+        if record is None:
+            raise BrokenCheckpointError(f"{path} holds no score it was chosen on")
+        return record
+    except PacoError as e:
+        print(f"warning: {e}{_set_aside(path, e)}; going on with no best checkpoint so far",
+              file=sys.stderr)
+        return None
+
+
+def selection_of(payload: dict[str, Any], path: Path) -> dict[str, Any] | None:
+    """The training evaluation a best checkpoint was chosen on, ``{"mean_success": float,
+    "env_steps": int}``, or None for any other checkpoint; a malformed one is broken."""
+    if "best" not in payload:
+        return None
+    try:
+        best = payload["best"]
+        return {"mean_success": float(best["mean_success"]), "env_steps": int(best["env_steps"])}
+    except (KeyError, TypeError, ValueError):
+        raise BrokenCheckpointError(f"{path} holds a malformed best-checkpoint record") from None
+
+
+# which checkpoint a command uses
 
 def resolve_checkpoint(path: str | Path, best: bool = False) -> Path:
     """A checkpoint file, or a run folder meaning its newest checkpoint (with ``best``, its
@@ -172,20 +342,8 @@ def _best_of(run_dir: Path) -> Path:
     raise PacoError(f"{run_dir} is a folder with no paco run in it")
 
 
-def selection_of(payload: dict[str, Any], path: Path) -> dict[str, Any] | None:
-    """The training evaluation a best checkpoint was chosen on, ``{"mean_success": float,
-    "env_steps": int}``, or None for any other checkpoint; a malformed one is broken."""
-    if "best" not in payload:
-        return None
-    try:
-        best = payload["best"]
-        return {"mean_success": float(best["mean_success"]), "env_steps": int(best["env_steps"])}
-    except (KeyError, TypeError, ValueError):
-        raise BrokenCheckpointError(f"{path} holds a malformed best-checkpoint record") from None
-
-
 def _is_run(path: Path) -> bool:
-    return (path / "checkpoints").is_dir() or (path / CONFIG_FILE).exists()
+    return checkpoint_dir(path).is_dir() or (path / CONFIG_FILE).exists()
 
 
 def run_dir_of(file: Path) -> Path | None:
@@ -193,7 +351,14 @@ def run_dir_of(file: Path) -> Path | None:
     ``RUN/config.json``), or None for a file outside any run."""
     file = Path(file)
     run = file.parent.parent
-    return run if file.parent.name == "checkpoints" and (run / CONFIG_FILE).exists() else None
+    return run if file.parent.name == CHECKPOINT_DIR and (run / CONFIG_FILE).exists() else None
+
+
+def load_checkpoint(path: str | Path, best: bool = False) -> tuple[dict[str, Any], Path]:
+    """A verified checkpoint dict from a file or a run folder (its newest checkpoint, or with
+    ``best`` its best one)."""
+    file = resolve_checkpoint(path, best)
+    return read_checkpoint(file), file
 
 
 def shipped_base(name: str) -> Path | None:
@@ -249,20 +414,85 @@ def default_checkpoint(root: Path = DEFAULT_ROOT) -> Path:
     return run
 
 
-def first_non_finite(obj: Any, where: str = "payload") -> str | None:
-    """The dotted path of the first float tensor in ``obj`` holding NaN or Inf, else None."""
-    if isinstance(obj, torch.Tensor):
-        if obj.is_floating_point() and not bool(torch.isfinite(obj).all()):
-            return where
-        return None
-    if isinstance(obj, dict):
-        items = obj.items()
-    elif isinstance(obj, list | tuple):
-        items = enumerate(obj)
-    else:
-        return None
-    for k, v in items:
-        found = first_non_finite(v, f"{where}.{k}")
-        if found:
-            return found
+# resuming a run, or continuing it in another folder
+
+def newest_valid_checkpoint(run_dir: Path) -> dict[str, Any] | None:
+    """The newest checkpoint that reads back. A broken one is renamed ``*.corrupt`` (kept, but
+    no longer counted among the newest checkpoints a run keeps); one that could not be read
+    at all (permissions, I/O) is only skipped."""
+    for path in reversed(run_checkpoints(run_dir)):
+        try:
+            return read_checkpoint(path)
+        except PacoError as e:
+            print(f"warning: {e}{_set_aside(path, e)}; trying an older checkpoint", file=sys.stderr)
     return None
+
+
+def _set_aside(path: Path, e: PacoError) -> str:
+    """Rename a broken checkpoint ``*.corrupt`` (kept, never read as a checkpoint again) and
+    say so for the warning; one that could not be read at all is left where it is."""
+    if isinstance(e, BrokenCheckpointError):
+        aside = path.with_name(path.name + ".corrupt")
+        with contextlib.suppress(OSError):
+            path.rename(aside)
+            return f"; moved it aside to {aside.name}"
+    return ""
+
+
+def weigh_resumed(run_dir: Path, ckpt: dict[str, Any], rows: list[dict[str, Any]],
+                  best: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The best so far, once the resumed checkpoint's own evaluation (its metrics row, if it has
+    one) is weighed again: a kill between writing it and best.ckpt, or a run folder without a
+    best.ckpt, would otherwise lose it. A best as late or later stays as it is."""
+    steps = ckpt["env_steps"]
+    if not rows or int(rows[-1]["env_steps"]) != steps:
+        return best
+    if best is not None and best["env_steps"] >= steps:
+        return best
+    score = float(rows[-1]["mean_success"])
+    if is_new_best(score, best):
+        return save_best(run_dir, ckpt, score)
+    return best
+
+
+def newest_readable(run_dir: Path) -> tuple[Path, int] | None:
+    """A run's newest checkpoint that reads back, and its env steps, without mending the run
+    (a broken file is only skipped): what a copy of a run starts from."""
+    for file in reversed(run_checkpoints(run_dir)):
+        try:
+            return file, int(read_checkpoint(file)["env_steps"])
+        except PacoError:
+            continue
+    return None
+
+
+def copy_checkpoints(file: Path, source: Path, run_dir: Path) -> None:
+    """Put the checkpoint ``file`` of run ``source``, and ``source``'s best.ckpt if it has one,
+    into ``run_dir``, so that resuming ``run_dir`` continues from ``file``."""
+    atomic_write_bytes(checkpoint_dir(run_dir) / Path(file).name, Path(file).read_bytes())
+    if best_checkpoint(source).exists():
+        atomic_write_bytes(best_checkpoint(run_dir), best_checkpoint(source).read_bytes())
+
+
+# rebuilding the agent
+
+def agent_from_checkpoint(ckpt: dict[str, Any], source: Path | str = "checkpoint",
+                          device: torch.device | str = "cpu") -> MultiTaskSAC:
+    """Rebuild the agent a checkpoint describes on ``device`` and load its weights and
+    optimiser states (loaded after the move, so they land on the parameters' device)."""
+    try:
+        config = from_dict(ckpt["config"])
+        agent = MultiTaskSAC(config.agent, len(ckpt["tasks"]), OBS_DIM, ACTION_DIM)
+        agent.load_state_dict(ckpt["agent"])
+        agent.to(device)
+        if "optimizers" in ckpt:
+            for name, opt in agent.optimizers().items():
+                opt.load_state_dict(ckpt["optimizers"][name])
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as e:
+        raise PacoError(f"{source} does not fit this version of paco: {error_summary(e)}") \
+            from None
+    unknown = [t for t in ckpt["tasks"] if t not in ALL_TASKS]
+    if unknown:
+        raise PacoError(f"{source} lists tasks that are not Meta-World v3 tasks: "
+                        f"{', '.join(map(str, unknown[:3]))}")
+    return agent

@@ -10,40 +10,11 @@ import numpy as np
 import torch
 
 from paco.agent import MultiTaskSAC
-from paco.checkpoint import error_summary, read_checkpoint, resolve_checkpoint, selection_of
+from paco.checkpoint import agent_from_checkpoint, load_checkpoint, selection_of
 from paco.config import EVAL_SEED, TrainConfig, from_dict
-from paco.envs import ACTION_DIM, ALL_TASKS, OBS_DIM, make_vector_env, resolve_task
+from paco.envs import OBS_DIM, make_vector_env, resolve_task
 from paco.errors import PacoError
 from paco.evaluate import evaluate_planned, format_table, plan_episodes, training_plan
-
-
-def agent_from_checkpoint(ckpt: dict[str, Any], source: Path | str = "checkpoint",
-                          device: torch.device | str = "cpu") -> MultiTaskSAC:
-    """Rebuild the agent a checkpoint describes on ``device`` and load its weights and
-    optimiser states (loaded after the move, so they land on the parameters' device)."""
-    try:
-        config = from_dict(ckpt["config"])
-        agent = MultiTaskSAC(config.agent, len(ckpt["tasks"]), OBS_DIM, ACTION_DIM)
-        agent.load_state_dict(ckpt["agent"])
-        agent.to(device)
-        if "optimizers" in ckpt:
-            for name, opt in agent.optimizers().items():
-                opt.load_state_dict(ckpt["optimizers"][name])
-    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as e:
-        raise PacoError(f"{source} does not fit this version of paco: {error_summary(e)}") \
-            from None
-    unknown = [t for t in ckpt["tasks"] if t not in ALL_TASKS]
-    if unknown:
-        raise PacoError(f"{source} lists tasks that are not Meta-World v3 tasks: "
-                        f"{', '.join(map(str, unknown[:3]))}")
-    return agent
-
-
-def load_checkpoint(path: str | Path, best: bool = False) -> tuple[dict[str, Any], Path]:
-    """A verified checkpoint dict from a file or a run folder (its newest checkpoint, or with
-    ``best`` its best one)."""
-    file = resolve_checkpoint(path, best)
-    return read_checkpoint(file), file
 
 
 class Policy:

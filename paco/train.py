@@ -2,8 +2,8 @@
 
 `train` checks what it is asked to do and hands the run to a `_Trainer`, whose loop reads as
 its phases: start (or resume), then per vector step collect, learn, the training curves'
-point, and evaluate and checkpoint. What the run folder holds, and how it is read and written,
-is in `paco.run_folder`.
+point, and evaluate and checkpoint. Its checkpoints (saving, the best so far, resuming) are
+`paco.checkpoint`'s; config.json and metrics.csv are `paco.run_folder`'s.
 """
 
 from __future__ import annotations
@@ -23,7 +23,22 @@ from tqdm import tqdm
 
 from paco.agent import MASKED_STREAK_WARNING, MultiTaskSAC
 from paco.buffer import TaskReplayBuffer
-from paco.checkpoint import METRICS_FILE, first_non_finite, run_checkpoints
+from paco.checkpoint import (
+    METRICS_FILE,
+    agent_from_checkpoint,
+    checkpoint_payload,
+    first_non_finite,
+    is_new_best,
+    newest_valid_checkpoint,
+    read_best,
+    restore_rng,
+    run_checkpoints,
+    save_best,
+    save_step_checkpoint,
+    seed_everything,
+    to_cpu,
+    weigh_resumed,
+)
 from paco.config import TrainConfig, replay_capacity, validate
 from paco.envs import (
     ACTION_DIM,
@@ -33,7 +48,6 @@ from paco.envs import (
     restore_env_rng_state,
     step_success,
     task_list,
-    true_next_obs,
 )
 from paco.errors import PacoError
 from paco.evaluate import Rollouts, evaluate_planned, training_plan
@@ -41,23 +55,8 @@ from paco.fastpath import one_blas_thread
 from paco.figures import composition_image
 from paco.logger import RunLogger, check_wandb, run_logger
 from paco.nn import NETWORKS
-from paco.policy import agent_from_checkpoint
-from paco.run_folder import (
-    MetricsLog,
-    checkpoint_payload,
-    is_new_best,
-    newest_valid_checkpoint,
-    prepare_run_dir,
-    read_best,
-    read_run_config,
-    restore_rng,
-    save_best,
-    save_step_checkpoint,
-    seed_everything,
-    to_cpu,
-    weigh_resumed,
-    write_run_config,
-)
+from paco.replay_loop import ReplayLoop
+from paco.run_folder import MetricsLog, prepare_run_dir, read_run_config, write_run_config
 
 PHASES = ("act", "env", "store", "sample", "update", "log", "eval", "other")
 """The phases of the training loop that `PhaseClock` times (``log``: the training curves, each
@@ -261,9 +260,10 @@ class _Trainer:
             self.best = weigh_resumed(self.run_dir, ckpt, self.metrics.rows, self.best)
         self.logger = self._open_logger(resume)
         self.agent.to(self.device)
-        self._open_envs(ckpt)
+        first_obs = self._open_envs(ckpt)
         self.learning_starts = self._learning_starts(ckpt)
         self._start_clocks()
+        self.loop = ReplayLoop(self.envs, self.buffer, first_obs, self.clock.mark)
 
     def _learning_starts(self, ckpt: dict[str, Any] | None) -> int:
         """The vector step of the first update: after the exploration steps, and on a resume
@@ -299,9 +299,9 @@ class _Trainer:
                 shutil.rmtree(self.run_dir, ignore_errors=True)
             raise
 
-    def _open_envs(self, ckpt: dict[str, Any] | None) -> None:
-        """The training and evaluation envs, the step counts, and the first observations
-        (a resume on an episode boundary redoes the reset it saved)."""
+    def _open_envs(self, ckpt: dict[str, Any] | None) -> np.ndarray:
+        """The training and evaluation envs and the step counts; returns the first
+        observations (a resume on an episode boundary redoes the reset it saved)."""
         config, num_tasks = self.config, self.num_tasks
         self.envs = make_vector_env(self.tasks, config.env, config.seed)
         self.eval_envs = make_vector_env(self.tasks, config.env, config.seed, planned=True)
@@ -312,11 +312,12 @@ class _Trainer:
         if ckpt is not None and "env_rng" in ckpt:
             # The checkpoint fell on an episode boundary: redo the same reset, exactly.
             restore_env_rng_state(self.envs, ckpt["env_rng"])
-            self.obs, _ = self.envs.reset()
+            first_obs, _ = self.envs.reset()
         else:  # a fresh run, or a stop mid-episode: start new, seeded episodes
-            self.obs, _ = self.envs.reset(
+            first_obs, _ = self.envs.reset(
                 seed=[config.seed * 7919 + self.vstep + i for i in range(num_tasks)])
         self.pre_reset_env_rng: str | None = None
+        return first_obs
 
     def _start_clocks(self) -> None:
         """The running statistics, the progress bar, the training curves and the clocks."""
@@ -347,13 +348,9 @@ class _Trainer:
             self.pre_reset_env_rng = env_rng_state(self.envs)  # this step ends every episode
         actions = self._act()
         self.clock.mark("act")
-        next_obs, reward, terminated, truncated, info = self.envs.step(actions)
-        self.clock.mark("env")
-        self.buffer.add(obs=self.obs, action=actions, reward=reward,
-                        next_obs=true_next_obs(next_obs, info), done=terminated)
+        terminated, truncated, info = self.loop.collect(actions)
         self.stats.add_train_success(step_success(info, self.num_tasks), terminated | truncated)
         self.clock.mark("store")
-        self.obs = next_obs
         self.vstep += 1
         self.env_steps = self.vstep * self.num_tasks
 
@@ -362,7 +359,7 @@ class _Trainer:
         config = self.config
         if self.vstep < config.exploration_steps and config.warmup_actions == "uniform":
             return self.np_rng.uniform(-1.0, 1.0, (self.num_tasks, ACTION_DIM)).astype(np.float32)
-        actions = self.agent.explore(self.obs, self.np_rng)
+        actions = self.agent.explore(self.loop.obs, self.np_rng)
         if not np.isfinite(actions).all():  # stop before NaN actions reach MuJoCo
             raise self._diverged("the actor's actions are NaN or Inf")
         return actions
@@ -371,10 +368,7 @@ class _Trainer:
 
     def learn(self) -> None:
         """One update on a batch drawn from every task's replay."""
-        scale = self._fault_scale()
-        batch = self.buffer.sample(self.per_task_batch)
-        self.clock.mark("sample")
-        update = self.agent.update(batch, loss_scale=scale)
+        update = self.loop.learn(self.agent, self.per_task_batch, self._fault_scale())
         self.stats.add_update(update)
         self.updates += 1
         self.clock.mark("update")

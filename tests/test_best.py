@@ -23,15 +23,17 @@ from paco.checkpoint import (
     BEST_CHECKPOINT,
     best_checkpoint,
     checkpoint_name,
+    is_new_best,
     latest_run,
+    read_best,
     read_checkpoint,
     resolve_checkpoint,
     run_checkpoints,
+    save_best,
 )
 from paco.cli import main
 from paco.config import EVAL_SEED, TrainConfig, preset
 from paco.errors import PacoError
-from paco.run_folder import is_new_best, read_best, save_best
 from paco.train import train
 
 TASKS = ("drawer-close-v3", "reach-v3")

@@ -18,12 +18,17 @@ from continual.scoring import Score, Scorer, best_index, reaches
 from continual.search import _ranks
 from continual.stage import assemble
 from paco.agent import MultiTaskSAC
-from paco.checkpoint import checkpoint_name, read_checkpoint, run_checkpoints, save_checkpoint
+from paco.checkpoint import (
+    checkpoint_name,
+    checkpoint_payload,
+    read_checkpoint,
+    run_checkpoints,
+    save_checkpoint,
+)
 from paco.cli import main
 from paco.config import EnvConfig, apply_overrides, preset
 from paco.envs import ACTION_DIM, OBS_DIM
 from paco.errors import PacoError
-from paco.run_folder import checkpoint_payload
 
 
 @pytest.fixture(scope="module", autouse=True)

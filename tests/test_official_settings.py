@@ -22,7 +22,7 @@ from continual.sac import task_view
 from continual.stage import assemble
 from paco.agent import CRITIC_OUTPUT_BOUND, PROJECTION_GAIN, TRUNCATED_NORMAL_STD, MultiTaskSAC
 from paco.bench import random_batch
-from paco.checkpoint import read_checkpoint, run_checkpoints
+from paco.checkpoint import agent_from_checkpoint, read_checkpoint, run_checkpoints
 from paco.cli import main as cli_main
 from paco.config import (
     LEGACY,
@@ -42,7 +42,6 @@ from paco.envs import ACTION_DIM, OBS_DIM
 from paco.errors import PacoError
 from paco.fastpath import one_blas_thread
 from paco.nn import CLIPPED_LOG_STD_MAX, CLIPPED_LOG_STD_MIN, NETWORKS
-from paco.policy import agent_from_checkpoint
 from paco.run_folder import read_run_config
 from paco.train import train
 

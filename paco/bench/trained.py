@@ -98,9 +98,9 @@ def bench_trained(args: argparse.Namespace, device: torch.device) -> dict[str, A
     import torch
 
     from paco.agent import MultiTaskSAC
+    from paco.checkpoint import agent_from_checkpoint, load_checkpoint
     from paco.envs import ACTION_DIM, OBS_DIM
     from paco.errors import PacoError
-    from paco.policy import agent_from_checkpoint, load_checkpoint
 
     if device.type != "cpu":
         raise PacoError("the trained case measures CPU subnormal arithmetic; use --device cpu")

@@ -1,0 +1,45 @@
+"""What made a run: the versions of paco and of the libraries its results depend on, and
+paco's git commit. config.json and every checkpoint record them."""
+
+from __future__ import annotations
+
+import functools
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+
+def versions() -> dict[str, str]:
+    """Versions of paco and of what its results depend on, with paco's git commit."""
+    out = {"python": platform.python_version()}
+    for pkg in ("paco", "torch", "metaworld", "mujoco", "gymnasium", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    out["paco_commit"] = source_commit() or "unknown"
+    return out
+
+
+@functools.cache
+def source_commit() -> str | None:
+    """The git commit of the source tree this process imported paco from, ending in
+    ``+dirty`` when tracked files differ from it; None when paco is not run from a git
+    checkout of its own (an installed wheel). Read once: later edits are not what runs."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(root), *args], capture_output=True,
+                                  text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    top = git("rev-parse", "--show-toplevel")
+    if top is None or Path(top).resolve() != root:  # e.g. site-packages inside some repo
+        return None
+    head = git("rev-parse", "HEAD")
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return None if head is None else head + ("+dirty" if dirty else "")
