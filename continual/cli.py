@@ -7,6 +7,7 @@ from pathlib import Path
 
 from continual.options import (
     GROW_ALPHAS,
+    GROW_CRITICS,
     GROW_INITS,
     SEARCHES,
     SEQUENCES,
@@ -63,6 +64,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grow-alpha", choices=GROW_ALPHAS, default=_DEFAULTS.grow_alpha,
                    help="the new task's temperature after growth: reset (init_alpha) or search "
                         f"(where the search left it) (default: {_DEFAULTS.grow_alpha})")
+    p.add_argument("--grow-critic", choices=GROW_CRITICS, default=_DEFAULTS.grow_critic,
+                   help="how the critic's new groups start: search (the new task's critic as "
+                        "the search trained it) or fresh (drawn anew, as from scratch) "
+                        f"(default: {_DEFAULTS.grow_critic})")
     p.add_argument("--grow-fixed-w", action="store_true",
                    help="keep w_new one-hot on the new groups after growth (default: it learns)")
     p.add_argument("--search-patience", type=count, default=_DEFAULTS.search_patience,
@@ -91,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
     opts = validate(ExtendOptions(
         search=args.search, search_steps=args.search_steps, threshold=args.threshold,
         grow_groups=args.grow_groups, grow_steps=args.grow_steps, grow_init=args.grow_init,
-        grow_alpha=args.grow_alpha, grow_learns_w=not args.grow_fixed_w,
+        grow_alpha=args.grow_alpha, grow_critic=args.grow_critic,
+        grow_learns_w=not args.grow_fixed_w,
         search_patience=args.search_patience,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes, seed=args.seed, progress=not args.no_progress,

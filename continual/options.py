@@ -10,6 +10,7 @@ from paco.errors import PacoError
 SEARCHES = ("gradient", "cmaes")
 GROW_INITS = ("fresh", "best")
 GROW_ALPHAS = ("reset", "search")
+GROW_CRITICS = ("fresh", "search")
 
 SEQUENCES: dict[str, tuple[str, ...]] = {
     # Continual World CW10, in its order.
@@ -43,6 +44,10 @@ class ExtendOptions:
     grow_alpha: str = "search"
     """The new task's temperature after growth: ``reset`` (``init_alpha``, as from scratch) or
     ``search`` (where the gradient search left it)."""
+    grow_critic: str = "search"
+    """How the critic's new groups start: ``search`` (the new task's own critic as the gradient
+    search trained it, on the subspace point's behaviour and temperature) or ``fresh`` (drawn
+    anew, as from scratch; the replay buffer is kept either way)."""
     grow_learns_w: bool = True
     """Whether w_new keeps learning after growth (it can then mix the frozen old groups into
     the new task's actor and critic); False keeps it one-hot on the new groups."""
@@ -69,6 +74,8 @@ def validate(o: ExtendOptions) -> ExtendOptions:
         (o.grow_steps >= 0, "--grow-steps must be >= 0"),
         (o.grow_init in GROW_INITS, f"--grow-init must be one of {', '.join(GROW_INITS)}"),
         (o.grow_alpha in GROW_ALPHAS, f"--grow-alpha must be one of {', '.join(GROW_ALPHAS)}"),
+        (o.grow_critic in GROW_CRITICS,
+         f"--grow-critic must be one of {', '.join(GROW_CRITICS)}"),
         (o.search_patience >= 0, "--search-patience must be >= 0"),
         (o.eval_every >= 1, "--eval-every must be >= 1"),
         (o.eval_episodes is None or o.eval_episodes >= 1, "--eval-episodes must be >= 1"),

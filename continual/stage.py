@@ -95,8 +95,9 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
     old groups frozen, and keep the best evaluated point.
 
     The actor's new groups start as ``opts.grow_init`` says: freshly drawn, or Φ composed at
-    the best subspace point (to float rounding). The critic's are the new task's own critic,
-    as the gradient search trained it, or a fresh one (see `NewTaskCritic`). The temperature
+    the best subspace point (to float rounding). The critic's are the new task's own critic
+    (`NewTaskCritic`): as the gradient search trained it, or freshly drawn, as
+    ``opts.grow_critic`` says (a fresh one also where no gradient search ran). The temperature
     restarts or continues as ``opts.grow_alpha`` says."""
     k, groups = agent.cfg.num_groups, opts.grow_groups
     if opts.grow_init == "best":
@@ -106,7 +107,8 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
         fresh = Actor(build_network(one, 1, OBS_DIM, 2 * ACTION_DIM, "actor"), ACTION_DIM,
                       one.std_transform)
         actor = grow(agent.actor, torch.ones(1), groups, source=fresh)
-    own = (found.critic or NewTaskCritic(agent.cfg)).critic  # one group, used with code [1]
+    searched = found.critic if opts.grow_critic == "search" else None
+    own = (searched or NewTaskCritic(agent.cfg)).critic  # one group, used with code [1]
     critic = grow(agent.critic, torch.ones(1), groups, source=own)
     w = torch.zeros(k + groups)
     w[k] = 1.0

@@ -204,6 +204,26 @@ def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_
             assert weight.abs().max() <= 1 / weight.shape[0] ** 0.5
 
 
+def test_grow_critic_fresh_draws_the_critics_new_groups_anew(smoke, tmp_path):
+    """--grow-critic: the critic's new groups are the search's critic or a new draw; the actor
+    and the old groups are the same either way."""
+    states = {}
+    for critic in ("search", "fresh"):
+        record = _extend(smoke, tmp_path / critic, "--new-task", "assembly-v3", "--search-steps",
+                         "60", "--search-patience", "60", "--eval-every", "60", "--threshold",
+                         "1", "--grow-steps", "0", "--grow-init", "fresh", "--grow-critic", critic)
+        assert record["options"]["grow_critic"] == critic
+        assert record["stages"][0]["old_tasks"]["max_abs_action_diff"] == 0.0
+        states[critic] = _agent_state(tmp_path / critic)
+    searched, fresh = states["search"], states["fresh"]
+    for name in searched:
+        if name.startswith("actor."):
+            assert torch.equal(searched[name], fresh[name]), name
+        elif name.startswith("critic.") and name.endswith(("weight", "bias")):
+            assert torch.equal(searched[name][:2], fresh[name][:2]), name  # the old groups
+            assert not torch.equal(searched[name][2], fresh[name][2]), name
+
+
 def _reach_skill_checkpoint(path: Path) -> Path:
     """Two tasks whose first w is a hand-made reach controller (action = tanh(10·(goal −
     hand))), listed as reach-wall-v3; the second group is its negative, so the other

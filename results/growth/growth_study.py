@@ -44,6 +44,10 @@ RECIPES: dict[str, list[str]] = {
                       "--grow-fixed-w"],
     # the best point's start, but a fresh α and the early stop
     "best-reset": ["--grow-init", "best", "--grow-alpha", "reset", "--search-patience", "5000"],
+    # everything new starts as from scratch: actor and critic groups, α, and w_new one-hot;
+    # only the replay buffer (the search's transitions) is kept
+    "scratch": ["--grow-init", "fresh", "--grow-alpha", "reset", "--grow-critic", "fresh",
+                "--search-patience", "5000", "--grow-fixed-w"],
 }
 THRESHOLD = 0.8
 
