@@ -75,6 +75,16 @@ def _method_label(method: str, k: int | None, members: list[Run]) -> str:
     return f"{name}, {len(members)} seed{'s' if len(members) > 1 else ''}"
 
 
+def _over_seeds(methods: dict, phrase: str) -> str:
+    """``phrase`` filled with what the curves average over; empty when every method has one
+    seed (a single run's values, no mean and no band)."""
+    counts = sorted({len(members) for members in methods.values()})
+    if counts == [1]:
+        return ""
+    seeds = f"{counts[0]} seeds" if len(counts) == 1 else f"{counts[0]}-{counts[-1]} seeds"
+    return phrase.format(seeds)
+
+
 def per_task_figure(setting: Setting, group: list[Run]) -> Figure:
     """One panel per method, one line per task: success (%, mean over seeds) against env
     steps, tasks in the first run's order."""
@@ -86,7 +96,7 @@ def per_task_figure(setting: Setting, group: list[Run]) -> Figure:
             draw(ax, steps, mean, np.full(len(steps), np.nan), short_name(task), i)  # no band
         finish(ax, _method_label(method, k, members), legend=False)
     fig.legend(*axes[0].get_legend_handles_labels(), loc="outside right center", frameon=False)
-    fig.suptitle(f"{setting.label}: success per task (mean over a method's seeds)")
+    fig.suptitle(f"{setting.label}: success per task" + _over_seeds(methods, " (mean over {})"))
     return fig
 
 
@@ -111,7 +121,8 @@ def write(runs: list[Run], out: Path) -> list[Path]:
         fig, ax = style.new_figure(6.4, 4.2)
         for i, ((method, k), members) in enumerate(method_rows(group).items()):
             draw(ax, *mean_curve(members), _method_label(method, k, members), i)
-        finish(ax, f"{setting.label}\nmean ± sample std over seeds")
+        spread = _over_seeds(method_rows(group), "\nmean ± sample std over {}")
+        finish(ax, setting.label + spread)
         paths += style.save(fig, out / f"curves_{setting.slug}")
         reason = _per_task_problem(setting, group)
         if reason:

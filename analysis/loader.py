@@ -235,12 +235,19 @@ class Checkpoint:
 
     @property
     def label(self) -> str:
-        """Two lines for figure titles: the run folder, and the checkpoint's env steps (and
-        whether it is the run's best)."""
+        """Lines for figure titles: the run (its folder, or ``folder/file`` for a checkpoint
+        outside any run), the checkpoint's env steps (and whether it is the run's best), and
+        for a ``paco extend`` output that each new task's row is its stage's best point."""
+        in_run = run_dir_of(self.path) is not None
+        run = self.run_dir.name if in_run else f"{self.path.parent.name}/{self.path.name}"
         if self.env_steps is None:
-            return f"{self.run_dir.name}\n{self.path.name}"
-        best = "best, " if self.policy.selection else ""
-        return f"{self.run_dir.name}\n{best}at {self.env_steps:,} env steps"
+            lines = [run, self.path.name] if in_run else [run]
+        else:
+            best = "best, " if self.policy.selection else ""
+            lines = [run, f"{best}at {self.env_steps:,} env steps"]
+        if (self.run_dir / EXTENSION_FILE).exists():
+            lines.append("new tasks at their stage's best evaluated point")
+        return "\n".join(lines)
 
 
 def load_checkpoints(paths: list[Path], best: bool = False) -> list[Checkpoint]:

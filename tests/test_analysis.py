@@ -166,7 +166,7 @@ def test_checkpoint_label_and_run_folder_survive_a_rename(three_task_run, tmp_pa
     shutil.copy(inside.path, moved)
     outside = load_checkpoints([moved])[0]
     assert outside.env_steps == 150 and outside.run_dir == tmp_path
-    assert outside.label == f"{tmp_path.name}\nat 150 env steps"
+    assert outside.label == f"{tmp_path.name}/best.ckpt\nat 150 env steps"
 
 
 def grown_extension(base: Path, out: Path, task: str) -> list[float]:
@@ -210,6 +210,19 @@ def test_pca_of_a_grown_run_marks_new_bases_and_compares_policies(smoke_run, tmp
         got = coords[column].to_numpy()
         sign = 1.0 if got @ want[:, i] >= 0 else -1.0
         np.testing.assert_allclose(got, sign * want[:, i], rtol=0, atol=1e-5)
+
+    from analysis.loader import load_checkpoints  # the title says which point the rows are
+    label = load_checkpoints([extended])[0].label.splitlines()
+    assert label[0] == "ext" and label[-1] == "new tasks at their stage's best evaluated point"
+    assert "new tasks" not in load_checkpoints([base])[0].label
+
+
+def test_curve_titles_claim_a_mean_only_over_several_seeds():
+    from analysis.curves import _over_seeds
+
+    assert _over_seeds({("paco", 3): ["s0"], ("mtsac", None): ["s0"]}, " (mean over {})") == ""
+    assert _over_seeds({("paco", 3): ["s0", "s1", "s2"]}, " (mean over {})") == " (mean over 3 seeds)"
+    assert _over_seeds({("paco", 3): ["s0", "s1"], ("mtsac", None): ["s0"]}, "{}") == "1-2 seeds"
 
 
 def test_pca_needs_three_tasks(two_task_run, capsys):
