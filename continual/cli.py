@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from continual.options import (
     GROW_ALPHAS,
@@ -16,6 +17,9 @@ from continual.options import (
 )
 from paco.counts import count
 from paco.errors import PacoError
+
+if TYPE_CHECKING:
+    from continual.report import Curve
 
 _DEFAULTS = ExtendOptions()
 
@@ -116,12 +120,28 @@ def run(args: argparse.Namespace) -> int:
                         f"{len(tasks)} stage(s), past the limit of {MAX_GROUPS}; lower "
                         "--grow-groups or add fewer tasks")
     references = dict(reference_curve(r) for r in args.reference)
-    for task in references:
+    for task, curve in references.items():
         if task not in tasks:
             raise PacoError(f"a --reference run trains {task}, which is not one of the new tasks")
+        _check_grid(task, curve, opts)
     out = args.out or default_out(base, tasks, opts.seed, DEFAULT_ROOT)
     print(f"output: {out}", flush=True)
     record = extend(base, tasks, out, opts, references)
     print()
     print(format_report(record))
     return 0
+
+
+def _check_grid(task: str, reference: Curve, opts: ExtendOptions) -> None:
+    """Forward transfer takes the reference at the stage's evaluation steps: refuse, before any
+    training, a reference that lacks one of them."""
+    steps = {x for x, _ in reference}
+    if not steps:
+        raise PacoError(f"the --reference run of {task} has no evaluations")
+    span = min(opts.budget, int(max(steps)))
+    missing = next((x for x in range(opts.eval_every, span + 1, opts.eval_every)
+                    if x not in steps), None)
+    if missing is not None:
+        raise PacoError(f"the --reference run of {task} has no evaluation at step {missing:,}, "
+                        f"where the stage evaluates (--eval-every {opts.eval_every}); forward "
+                        "transfer needs the reference on the same steps")

@@ -25,7 +25,7 @@ import torch
 from tqdm import tqdm
 
 from continual.options import ExtendOptions
-from continual.report import Curve, forward_transfer
+from continual.report import Curve, forward_transfer, matched_curves
 from continual.sac import TaskLearner
 from continual.scoring import PointHook, Scorer
 from continual.stage import StageOutcome, learn_task
@@ -195,6 +195,18 @@ def _transfer_summary(stages: list[dict[str, Any]]) -> dict[str, Any]:
             "mean": float(np.mean(values)) if values else None}
 
 
+def _transfer(task: str, curve: Curve, reference: Curve, budget: int) -> dict[str, Any]:
+    """The stage's forward transfer against its reference, and the steps it spans; None,
+    with a note, when the reference was not evaluated on the stage's grid."""
+    try:
+        _, _, span = matched_curves(curve, reference, budget)
+        value = forward_transfer(curve, reference, budget)
+    except ValueError as e:
+        print(f"note: {task}: no forward transfer: {e}", file=sys.stderr)
+        return {"forward_transfer": None, "forward_transfer_note": str(e)}
+    return {"forward_transfer": value, "forward_transfer_steps": int(span)}
+
+
 def _stage_curve(outcome: StageOutcome) -> Curve:
     points = outcome.found.curve + (outcome.growth.curve if outcome.growth else [])
     return [(p["steps"], p["success"]) for p in points]
@@ -323,7 +335,7 @@ def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
     agent, config, tasks = base.agent, base.config, base.tasks
     episodes = opts.eval_episodes or config.eval_episodes
     batch = max(1, config.agent.batch_size // len(tasks))
-    budget = opts.search_steps + (opts.grow_steps if opts.grow_groups else 0)
+    budget = opts.budget
     capacity = max(1, min(replay_capacity(config, len(tasks)), budget))
     all_tasks = tasks + new_tasks
 
@@ -358,8 +370,7 @@ def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         stage["distinct_episodes"] = record["eval_distinct_episodes"]
         stage["old_tasks"] = _old_tasks_check(agent, outcome.agent, tasks, success, after, probe)
         if task in references and budget > 0:
-            stage["forward_transfer"] = forward_transfer(_stage_curve(outcome),
-                                                         references[task], budget)
+            stage.update(_transfer(task, _stage_curve(outcome), references[task], budget))
         stage["wall_time_s"] = round(time.time() - start, 1)
         record["stages"].append(stage)
         matrix_rows.append([*map(float, after), *([None] * (len(new_tasks) - i - 1))])

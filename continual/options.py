@@ -63,6 +63,11 @@ class ExtendOptions:
     tensorboard: bool = True
     """Log each stage's curves as TensorBoard event files in ``OUT/tb/``."""
 
+    @property
+    def budget(self) -> int:
+        """A stage's learning env steps on its task: the search's, plus growth's if it may grow."""
+        return self.search_steps + (self.grow_steps if self.grow_groups else 0)
+
 
 def validate(o: ExtendOptions) -> ExtendOptions:
     """Reject settings that cannot work, with one line naming the option."""

@@ -44,12 +44,42 @@ def steps_to(curve: Curve, threshold: float) -> int | None:
     return next((int(x) for x, y in sorted(curve) if y >= threshold), None)
 
 
+def matched_curves(curve: Curve, reference: Curve, budget: float) -> tuple[Curve, Curve, float]:
+    """Both curves on one grid, and the span they are compared over.
+
+    The span is the budget, cut at the reference's last evaluation: no reference value is
+    held past it. The grid is the extension's own evaluation steps in the span, and after its
+    last one (its stage is over and its policy no longer changes) the reference's. The
+    extension's values there are its last; the reference's must be its own evaluations at
+    those steps. A reference missing one of them raises ValueError, which names the step."""
+    if not curve or not reference:
+        raise ValueError("both curves need at least one point")
+    span = min(float(budget), max(x for x, _ in reference))
+    ours = dict(sorted(curve))
+    theirs = dict(reference)
+    last = max(ours)
+    grid = sorted({x for x in ours if x <= span} | {x for x in theirs if last < x <= span})
+    missing = [x for x in grid if x > 0 and x not in theirs]
+    if missing:
+        raise ValueError(f"the reference has no evaluation at step {missing[0]:,.0f} of the "
+                         "extension's grid; evaluate it on the same steps (--eval-every)")
+    held = ours[last]
+    return ([(x, ours.get(x, held)) for x in grid],
+            [(x, theirs[x]) for x in grid if x in theirs], span)
+
+
 def forward_transfer(curve: Curve, reference: Curve, budget: float) -> float | None:
-    """(AUC - AUC_ref) / (1 - AUC_ref); None when the reference is perfect from the start."""
-    ref = auc(reference, budget)
+    """Continual World's forward transfer, (AUC - AUC_ref) / (1 - AUC_ref), with both curves
+    on the extension's grid over the reference's span (`matched_curves`); None when the
+    reference is perfect over it. A from-scratch reference not evaluated at step 0 starts
+    from success 0 there (`auc`)."""
+    ours, theirs, span = matched_curves(curve, reference, budget)
+    if span <= 0:
+        return None
+    ref = auc(theirs, span)
     if ref >= 1.0:
         return None
-    return (auc(curve, budget) - ref) / (1.0 - ref)
+    return (auc(ours, span) - ref) / (1.0 - ref)
 
 
 def reference_curve(run_dir: Path) -> tuple[str, Curve]:

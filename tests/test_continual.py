@@ -344,6 +344,40 @@ def test_forward_transfer_is_the_normalised_area_between_curves(tmp_path):
         reference_curve(run)
 
 
+def test_forward_transfer_takes_the_reference_at_the_extensions_steps_and_never_past_its_end():
+    from continual.report import matched_curves
+
+    # the extension evaluated every 10k, the reference every 5k: only the 10k points count
+    ours = [(0, 0.0), (10, 0.0), (20, 0.0), (30, 1.0), (40, 1.0)]
+    theirs = [(x, 1.0 if x in (15, 25, 35) else 0.0) for x in range(5, 41, 5)]
+    mine, ref, span = matched_curves(ours, theirs, 40)
+    assert span == 40 and [x for x, _ in ref] == [10, 20, 30, 40] and mine == ours
+    assert forward_transfer(ours, theirs, 40) == pytest.approx((0.375 - 0.0) / 1.0)
+    # a reference that stopped at 60 of a 120 budget is compared over 60 only; the extension
+    # (solved with no learning, one point) is held, as its policy no longer changes
+    stopped = [(5, 0.0)] + [(x, 1.0) for x in range(10, 61, 5)]
+    mine, ref, span = matched_curves([(0, 1.0)], stopped, 120)
+    assert span == 60 and mine[-1] == (60, 1.0) and ref == stopped
+    ref_auc = (2.5 + 50) / 60  # 0 at 0 and 5, a ramp to 1 at 10, then 1 to 60
+    assert auc(ref, 60) == pytest.approx(ref_auc)
+    assert forward_transfer([(0, 0.5)], stopped, 120) == pytest.approx((0.5 - ref_auc) / (1 - ref_auc))
+    # a reference evaluated off the extension's grid is refused, naming the step
+    with pytest.raises(ValueError, match="no evaluation at step 10"):
+        matched_curves(ours, [(x, 0.0) for x in (15, 40)], 40)
+
+
+def test_a_reference_off_the_stages_grid_is_refused_before_training(smoke, tmp_path, capsys):
+    ref = tmp_path / "coarse"
+    ref.mkdir()
+    (ref / "config.json").write_text(json.dumps({"tasks": ["reach-wall-v3"]}))
+    (ref / "metrics.csv").write_text("env_steps,success_reach-wall-v3\n120,0.5\n240,0.5\n")
+    _one_line_error(capsys, ["extend", "--checkpoint", str(smoke), "--new-task", "reach-wall-v3",
+                             "--search-steps", "240", "--eval-every", "60", "--reference",
+                             str(ref), "--out", str(tmp_path / "out")],
+                    "no evaluation at step 60", "--eval-every 60")
+    assert not (tmp_path / "out").exists()
+
+
 def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path):
     ref = tmp_path / "scratch"
     ref.mkdir()
@@ -374,6 +408,7 @@ def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path)
     own = auc([(p["steps"], p["success"]) for p in points], 120)
     expected = (own - 0.375) / (1 - 0.375)
     assert first["forward_transfer"] == pytest.approx(expected)
+    assert first["forward_transfer_steps"] == 120
     assert transfer["mean"] == pytest.approx(expected)
     assert paco.load(out).tasks == tasks
     assert len(run_checkpoints(out)) == 1
