@@ -27,6 +27,7 @@ _DECISIONS = {  # how each stage decision is drawn: marker, colour, filled, lege
     "grown": ("^", style.OKABE_ITO[3], True, "Φ grown"),
     "subspace": ("o", style.OKABE_ITO[0], False, "solved in Φ's subspace"),
     "subspace-below-threshold": ("X", style.OKABE_ITO[6], True, "kept in the subspace, unsolved"),
+    "finetuned": ("D", style.OKABE_ITO[5], True, "fine-tuned (nothing protected)"),
 }
 
 

@@ -10,6 +10,7 @@ from continual.options import (
     GROW_ALPHAS,
     GROW_CRITICS,
     GROW_INITS,
+    METHODS,
     SEARCHES,
     SEQUENCES,
     ExtendOptions,
@@ -56,6 +57,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threshold", type=float, default=_DEFAULTS.threshold,
                    help="success in [0, 1] that counts as solved in the subspace "
                         f"(default: {_DEFAULTS.threshold})")
+    p.add_argument("--method", choices=METHODS, default=_DEFAULTS.method,
+                   help="paco (search the subspace, grow Φ if needed, the old tasks kept bit "
+                        "for bit) or finetune (the baseline: all of Φ and w_new train on each "
+                        "new task for the stage's budget, nothing protected) "
+                        f"(default: {_DEFAULTS.method})")
     p.add_argument("--grow-groups", type=count, default=_DEFAULTS.grow_groups,
                    help="new groups per layer when the search fails; 0 never grows "
                         f"(default: {_DEFAULTS.grow_groups})")
@@ -98,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     from paco.config import MAX_GROUPS
 
     opts = validate(ExtendOptions(
-        search=args.search, search_steps=args.search_steps, threshold=args.threshold,
+        method=args.method, search=args.search, search_steps=args.search_steps, threshold=args.threshold,
         grow_groups=args.grow_groups, grow_steps=args.grow_steps, grow_init=args.grow_init,
         grow_alpha=args.grow_alpha, grow_critic=args.grow_critic,
         grow_learns_w=not args.grow_fixed_w,
@@ -114,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
         tasks = new_task_list(list(SEQUENCES[args.sequence]), base, sequence=args.sequence)
     else:
         tasks = new_task_list(args.new_task, base)
-    most = base.config.agent.num_groups + opts.grow_groups * len(tasks)
+    grows = opts.grow_groups if opts.method == "paco" else 0
+    most = base.config.agent.num_groups + grows * len(tasks)
     if most > MAX_GROUPS:
         raise PacoError(f"K could grow from {base.config.agent.num_groups} to {most} over "
                         f"{len(tasks)} stage(s), past the limit of {MAX_GROUPS}; lower "

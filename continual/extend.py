@@ -240,7 +240,7 @@ def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episode
     }
     if growth is not None:
         record["growth"] = {
-            "groups": opts.grow_groups,
+            "groups": record["k_after"] - k_before,
             "curve": growth.curve,
             "steps": growth.steps,
             "updates": growth.updates,

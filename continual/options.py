@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from paco.config import MAX_GROUPS
 from paco.errors import PacoError
 
+METHODS = ("paco", "finetune")
 SEARCHES = ("gradient", "cmaes")
 GROW_INITS = ("fresh", "best")
 GROW_ALPHAS = ("reset", "search")
@@ -27,6 +28,9 @@ SEQUENCES: dict[str, tuple[str, ...]] = {
 class ExtendOptions:
     """How each new task is learned (one stage per task)."""
 
+    method: str = "paco"
+    """``paco`` (search the subspace, grow Φ if needed; the old tasks are kept bit for bit) or
+    ``finetune`` (the baseline: train all of Φ and w_new on the new task, nothing kept)."""
     search: str = "gradient"
     """``gradient`` (SAC training w_new only) or ``cmaes`` (evolution strategy over w_new)."""
     search_steps: int = 20_000
@@ -72,6 +76,7 @@ class ExtendOptions:
 def validate(o: ExtendOptions) -> ExtendOptions:
     """Reject settings that cannot work, with one line naming the option."""
     checks = [
+        (o.method in METHODS, f"--method must be one of {', '.join(METHODS)}"),
         (o.search in SEARCHES, f"--search must be one of {', '.join(SEARCHES)}"),
         (0.0 <= o.threshold <= 1.0, f"--threshold must be in [0, 1], got {o.threshold:g}"),
         (o.search_steps >= 0, "--search-steps must be >= 0"),

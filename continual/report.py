@@ -128,12 +128,14 @@ def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
         "subspace": "solved in the subspace (Φ unchanged)",
         "grown": f"grown: Φ got {stage['k_after'] - stage['k_before']} new group(s) per layer",
         "subspace-below-threshold": "kept in the subspace below the threshold (--grow-groups 0)",
+        "finetuned": "fine-tuned: all of Φ and w_new trained on it (--method finetune)",
     }[stage["decision"]]
+    tuned = "fine-tuning" if stage["decision"] == "finetuned" else "growth"
     found = stage["search"]
     chosen = next(c["name"] for c in found["candidates"] if c["chosen"])
     old = stage["old_tasks"]
     lines = [f"stage {index}/{count}: {stage['task']}"]
-    for name, part in (("search", stage["search"]), ("growth", stage["growth"])):
+    for name, part in (("search", stage["search"]), (tuned, stage["growth"])):
         if part and part.get("updates") and part.get("masked_updates") == part["updates"]:
             lines.append(f"  WARNING:      all {part['updates']} updates of the {name} were masked as "
                          "extreme (non-finite loss): the new task learned nothing there")
@@ -147,9 +149,10 @@ def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
         lines.append(f"  search SAC:   {_updates_line(found)}")
     if stage["growth"]:
         g = stage["growth"]
-        lines.append(f"  growth:       {g['steps']} SAC steps, best success {g['best']['success']:.2f}")
+        lines.append(f"  {tuned + ':':<13} {g['steps']} SAC steps, best success "
+                     f"{g['best']['success']:.2f}")
         if g.get("updates"):
-            lines.append(f"  growth SAC:   {_updates_line(g)}")
+            lines.append(f"  {tuned + ' SAC:':<13} {_updates_line(g)}")
     lines += [
         f"  new task:     success {stage['success']:.2f} as `paco eval` measures it "
         f"({stage['episodes']} episodes{_distinct(stage)}, not the ones the search scored)",

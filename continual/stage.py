@@ -7,6 +7,8 @@ Decisions:
 - ``grown``: it did not; ``--grow-groups`` new groups are added and trained for the new task.
 - ``subspace-below-threshold``: it did not, but growth is off (``--grow-groups 0``); the best
   point is kept anyway.
+- ``finetuned`` (``--method finetune``, the baseline with nothing protected): Φ and w_new
+  train together on the new task from the best candidate, so the old tasks' policies change.
 """
 
 from __future__ import annotations
@@ -68,6 +70,8 @@ def learn_task(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, score
                on_point: PointHook) -> StageOutcome:
     """Search the subspace for the new task, decide, grow if needed; the old agent is left as
     it was. Each point of the search and growth curves goes to ``on_point`` as it is made."""
+    if opts.method == "finetune":
+        return _finetune(agent, tasks, opts, scorer, make_learner, bar, on_point)
     found = search(agent, tasks, opts, scorer, make_learner, bar, on_point)
     solved = reaches(found.score.success, opts.threshold)
     if solved or opts.grow_groups == 0:
@@ -117,11 +121,41 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
     view = task_view(agent.cfg, actor, critic, w, log_alpha, learns_w=opts.grow_learns_w)
 
     steps = opts.grow_steps + (opts.search_steps - found.steps if found.gave_up_at else 0)
-    start = scorer(view.actor, view.composition.detach())[0]
+    return _train_view(view, found, steps, opts, scorer, make_learner, bar, on_point,
+                       f"growth started: K {k} -> {k + groups}", "the new groups", "growth")
+
+
+def _finetune(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: Scorer,
+              make_learner: Callable[[], TaskLearner], bar: tqdm,
+              on_point: PointHook) -> StageOutcome:
+    """The fine-tuning baseline: score the candidates as the search does, then train all of Φ
+    (actor and critic) and w_new on the new task from the best one, for the stage's whole
+    budget, with a fresh temperature. Nothing protects the old tasks; K does not change."""
+    found = search(agent, tasks, replace(opts, search_steps=0), scorer, make_learner, bar,
+                   on_point)
+    view = task_view(agent.cfg, _trainable_copy(agent.actor), _trainable_copy(agent.critic),
+                     found.w, math.log(agent.cfg.init_alpha))
+    k = agent.cfg.num_groups
+    tuned = _train_view(view, found, opts.budget, opts, scorer, make_learner, bar, on_point,
+                        f"fine-tuning started: K {k}", "all of Φ and w_new", "finetune")
+    new = assemble(agent, tuned.view.actor, tuned.view.critic, tuned.view.critic_target,
+                   tuned.view.composition.detach()[0], float(tuned.view.log_alpha.detach()[0]),
+                   int(tuned.view.extreme_counts[0]))
+    return StageOutcome(new, "finetuned", found, tuned)
+
+
+def _train_view(view: MultiTaskSAC, found: SearchResult, steps: int, opts: ExtendOptions,
+                scorer: Scorer, make_learner: Callable[[], TaskLearner], bar: tqdm,
+                on_point: PointHook, started: str, what: str, name: str) -> GrowthResult:
+    """SAC on ``view`` for ``steps`` env steps after the search's, evaluated every
+    ``eval_every``; the view ends restored to its best evaluated point. ``started`` and
+    ``what`` word the progress line, ``name`` the phase in the curve hook and its lines."""
+    w = view.composition.detach()[0].clone()
+    start = scorer(view.actor, w[None])[0]
     out = GrowthResult(view, start, [curve_point(found.steps, start, w)], 0, 0)
     on_point("growth", out.curve[0])
-    phase(bar, f"growth started: K {k} -> {k + groups}, success {start.success:.2f} at the start; "
-               f"SAC on the new groups for {steps} env steps")
+    phase(bar, f"{started}, success {start.success:.2f} at the start; SAC on {what} for "
+               f"{steps} env steps")
     best_state = snapshot(view)
 
     def evaluate(step: int) -> bool:
@@ -135,7 +169,7 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
         on_point("growth", out.curve[-1])
         if score > out.score:
             out.score, best_state = score, snapshot(view)
-        evaluation(bar, f"growth step {step}: success {score.success:.2f}, "
+        evaluation(bar, f"{name} step {step}: success {score.success:.2f}, "
                         f"best {out.score.success:.2f}")
         return False
 
@@ -146,8 +180,8 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
         out.updates = learner.updates - updates_before
         out.stats = learner.log.summary()
     view.load_state_dict(best_state)
-    phase(bar, f"growth finished after {out.steps} env steps: best success {out.score.success:.2f}"
-               + masked_note(out.stats))
+    phase(bar, f"{name} finished after {out.steps} env steps: best success "
+               f"{out.score.success:.2f}" + masked_note(out.stats))
     return out
 
 

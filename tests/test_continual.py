@@ -84,6 +84,27 @@ def test_gradient_search_freezes_phi_and_learns_only_w_new(smoke, tmp_path):
     assert paco.load(out).tasks == ["reach-v3", "push-v3", "reach-wall-v3"]
 
 
+def test_finetune_trains_all_of_phi_on_the_new_task_and_changes_the_old_policies(smoke, tmp_path):
+    out = tmp_path / "ft"
+    record = _extend(smoke, out, "--new-task", "reach-wall-v3", "--method", "finetune",
+                     "--search-steps", "60", "--grow-steps", "60", "--eval-every", "60",
+                     "--threshold", "1")
+    stage = record["stages"][0]
+    assert record["options"]["method"] == "finetune"
+    assert stage["decision"] == "finetuned" and stage["k_before"] == stage["k_after"] == 2
+    assert stage["search"]["steps"] == 0 and stage["search"]["updates"] == 0  # candidates only
+    tuned = stage["growth"]
+    assert tuned["groups"] == 0 and tuned["steps"] == 120 and tuned["updates"] > 0
+    assert [p["steps"] for p in tuned["curve"]] == [0, 60, 120]
+    old, new = _agent_state(smoke), _agent_state(out)
+    changed = [n for n, t in _networks(old).items() if not torch.equal(t, new[n])]
+    assert any(n.startswith("actor.") for n in changed) and any(n.startswith("critic.") for n in changed)
+    assert torch.equal(new["composition"][:2], old["composition"])  # old rows as they were
+    assert stage["old_tasks"]["max_abs_action_diff"] > 0  # so their policies moved with Φ
+    assert paco.load(out).tasks == ["reach-v3", "push-v3", "reach-wall-v3"]
+    assert "fine-tuned" in format_report(record)
+
+
 def test_cmaes_growth_keeps_old_actions_bit_identical(smoke, tmp_path):
     old_file = run_checkpoints(smoke)[-1]
     digest = hashlib.sha256(old_file.read_bytes()).hexdigest()
