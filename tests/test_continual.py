@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +14,7 @@ import torch
 
 import paco
 from continual.extend import action_drift
-from continual.growth import comp_layers, freeze_old_groups, grow
+from continual.growth import comp_layers, freeze_old_groups, grow, old_groups_equal
 from continual.report import auc, format_report, forward_transfer, reference_curve, steps_to
 from continual.scoring import Score, Scorer, best_index, reaches
 from continual.search import _ranks
@@ -560,3 +562,51 @@ def test_extend_learns_on_a_base_whose_loss_starts_above_epsilon(smoke, tmp_path
     stuck = json.loads(json.dumps(record))
     stuck["stages"][0]["growth"]["masked_updates"] = growth["updates"]
     assert f"all {growth['updates']} updates of the growth were masked" in format_report(stuck)
+
+
+def test_growth_from_scratch_learns_update_for_update_as_a_new_one_group_sac():
+    """The `scratch` recipe (fresh actor and critic groups, α reset, w_new one-hot and fixed)
+    is, update for update, SAC on a new network: the grown view and a one-task, one-group
+    agent that starts from the same draws make the same updates on the same batches, bit for
+    bit (the frozen old groups enter with weight 0, which is exact)."""
+    from dataclasses import replace
+
+    from continual.sac import task_view
+    from paco.agent import build_actor, build_critic
+    from paco.config import VARIANTS, AgentConfig
+
+    torch.manual_seed(0)
+    cfg = AgentConfig(**VARIANTS["paco"], num_groups=3, hidden=(16, 16), batch_size=48)
+    base = MultiTaskSAC(cfg, 3, OBS_DIM, ACTION_DIM)
+    one = replace(cfg, num_groups=1)
+    actor, critic = build_actor(one, 1, OBS_DIM, ACTION_DIM), build_critic(one, 1, OBS_DIM, ACTION_DIM)
+    log_alpha = math.log(cfg.init_alpha)
+    alone = task_view(cfg, copy.deepcopy(actor), copy.deepcopy(critic), torch.ones(1), log_alpha,
+                      learns_w=False)
+    grown_actor = grow(base.actor, torch.ones(1), 1, source=actor)
+    grown_critic = grow(base.critic, torch.ones(1), 1, source=critic)
+    freeze_old_groups(grown_actor, 3)
+    freeze_old_groups(grown_critic, 3)
+    grown = task_view(cfg, grown_actor, grown_critic, torch.tensor([0.0, 0.0, 0.0, 1.0]),
+                      log_alpha, learns_w=False)
+
+    g = torch.Generator().manual_seed(1)
+    for step in range(25):
+        batch = {"obs": torch.randn(1, 16, OBS_DIM, generator=g),
+                 "action": torch.rand(1, 16, ACTION_DIM, generator=g) * 2 - 1,
+                 "reward": torch.rand(1, 16, generator=g),
+                 "next_obs": torch.randn(1, 16, OBS_DIM, generator=g),
+                 "done": torch.zeros(1, 16)}
+        torch.manual_seed(100 + step)
+        a = alone.update(batch)
+        torch.manual_seed(100 + step)
+        b = grown.update(batch)
+        for key in ("critic_loss", "actor_loss"):
+            torch.testing.assert_close(b[key], a[key], rtol=0, atol=0)
+    for name in ("actor", "critic", "critic_target"):
+        for mine, theirs in zip(comp_layers(getattr(grown, name)), comp_layers(getattr(alone, name)),
+                                strict=True):
+            torch.testing.assert_close(mine.weight[3:], theirs.weight, rtol=0, atol=0)
+            torch.testing.assert_close(mine.bias[3:], theirs.bias, rtol=0, atol=0)
+    torch.testing.assert_close(grown.log_alpha, alone.log_alpha, rtol=0, atol=0)
+    assert old_groups_equal(base.actor, grown.actor) and old_groups_equal(base.critic, grown.critic)
