@@ -1,8 +1,9 @@
 """The growth study: how fast ``paco extend`` learns a new task that the subspace does not hold,
 with each growth recipe, against the same task learned from scratch.
 
-For each task it trains one from-scratch reference (a one-task ``paco train`` run with the
-extension's SAC settings: the one-hot MLP, batch 384 / 3 = 128, the base's preset), then runs
+For each task it trains from-scratch references (one-task ``paco train`` runs with the
+extension's SAC settings: the one-hot MLP, batch 384 / 3 = 128, the base's preset; one per
+``--reference-seeds``, and forward transfer is against their mean curve), then runs
 ``paco extend`` on the shipped base with each recipe and seed, on the same evaluation grid and
 budget (``--search-steps`` + ``--grow-steps`` = ``--steps``). It writes one CSV row per run and
 a markdown table (recipe × task: steps to first success ≥ 0.8, and forward transfer, mean ±
@@ -132,14 +133,21 @@ def stage_curve(stage: dict) -> Curve:
     return [(p["steps"], p["success"]) for p in stage["search"]["curve"] + growth]
 
 
-def row(task: str, recipe: str, seed: int, folder: Path, ref: Curve, budget: int) -> dict:
+def mean_curve(curves: list[Curve]) -> Curve:
+    """The references' mean success at the steps where every one of them was evaluated."""
+    common = set.intersection(*({x for x, _ in c} for c in curves))
+    return [(x, statistics.mean(dict(c)[x] for c in curves)) for x in sorted(common)]
+
+
+def row(task: str, recipe: str, seed: int, folder: Path, refs: list[Curve], budget: int) -> dict:
     stage = json.loads((folder / "extension.json").read_text())["stages"][0]
     curve = stage_curve(stage)
     return {"task": task, "recipe": recipe, "seed": seed, "decision": stage["decision"],
             "search_steps": stage["search"]["steps"],
             "steps_to_0.8": steps_to(curve, THRESHOLD),
-            "scratch_steps_to_0.8": steps_to(ref, THRESHOLD),
-            "forward_transfer": forward_transfer(curve, ref, budget),
+            "scratch_steps_to_0.8": " ".join(str(steps_to(r, THRESHOLD)) for r in refs),
+            "reference_seeds": len(refs),
+            "forward_transfer": forward_transfer(curve, mean_curve(refs), budget),
             "final_success": curve[-1][1], "wall_time_s": stage["wall_time_s"]}
 
 
@@ -159,9 +167,10 @@ def table(rows: list[dict], tasks: list[str], recipes: list[str]) -> str:
     """Recipe × task: steps to first ≥ 0.8 per seed (scratch in the header) and FT mean ± std."""
     head = "| recipe | " + " | ".join(tasks) + " |"
     lines = [head, "|" + "---|" * (len(tasks) + 1)]
-    scratch = {r["task"]: r["scratch_steps_to_0.8"] for r in rows}
-    lines.append("| from scratch (steps to 0.8) | "
-                 + " | ".join(_steps([scratch.get(t)]) if t in scratch else "" for t in tasks) + " |")
+    scratch = {r["task"]: [None if v == "None" else int(v) for v in r["scratch_steps_to_0.8"].split()]
+               for r in rows}
+    lines.append("| from scratch (steps to 0.8, per reference seed) | "
+                 + " | ".join(_steps(scratch[t]) if t in scratch else "" for t in tasks) + " |")
     for recipe in recipes:
         cells = []
         for t in tasks:
@@ -178,7 +187,8 @@ def main() -> None:
     p.add_argument("--tasks", required=True, help="comma-separated new tasks")
     p.add_argument("--recipes", default="fresh,best", help=f"of {', '.join(RECIPES)}")
     p.add_argument("--seeds", default="0,1", help="extension seeds")
-    p.add_argument("--reference-seed", type=int, default=0)
+    p.add_argument("--reference-seeds", default="0",
+                   help="seeds of the from-scratch references; FT is against their mean")
     p.add_argument("--base", default="quick", help="checkpoint or shipped base to extend")
     p.add_argument("--preset", default="quick", help="the base's preset, for the references")
     p.add_argument("--steps", type=int, default=60_000, help="budget per task (env steps)")
@@ -191,6 +201,7 @@ def main() -> None:
     a = p.parse_args()
     tasks, recipes = a.tasks.split(","), a.recipes.split(",")
     seeds = [int(s) for s in a.seeds.split(",")]
+    ref_seeds = [int(s) for s in a.reference_seeds.split(",")]
     if unknown := set(recipes) - set(RECIPES):
         sys.exit(f"unknown recipe(s): {', '.join(sorted(unknown))}")
     a.runs.mkdir(parents=True, exist_ok=True)
@@ -198,19 +209,20 @@ def main() -> None:
     for seed in seeds:  # every task and recipe at the first seed before any at the next
         for task in tasks:
             try:
-                ref_dir = reference(task, a.reference_seed, a)
+                ref_dirs = [reference(task, s, a) for s in ref_seeds]
             except NotRun:
                 continue
             for recipe in recipes:
                 try:
-                    folder = extension(task, recipe, seed, ref_dir, a)
+                    folder = extension(task, recipe, seed, ref_dirs[0], a)
                 except NotRun:
                     continue
                 if a.dry_run:
                     continue
                 if a.report_only:
                     keep_records(folder, a)
-                rows.append(row(task, recipe, seed, folder, reference_curve(ref_dir)[1], a.steps))
+                refs = [reference_curve(d)[1] for d in ref_dirs]
+                rows.append(row(task, recipe, seed, folder, refs, a.steps))
                 publish(rows, tasks, recipes, a.out)  # after each run: a long study shows as it goes
 
 
