@@ -10,6 +10,7 @@ import importlib
 import sys
 
 from paco.errors import PacoError
+from paco.provenance import source_commit
 
 # Each subcommand lives in its own module, which defines add_arguments(parser) (cheap, no
 # heavy imports) and run(args) -> int.
@@ -53,6 +54,8 @@ def _version() -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # the commit as the command starts (cached): edits made while it runs are not what runs
+    source_commit()
     try:
         module = importlib.import_module(COMMANDS[args.command][0])
         return int(module.run(args) or 0)
