@@ -10,6 +10,7 @@ from continual.options import (
     GROW_ALPHAS,
     GROW_CRITICS,
     GROW_INITS,
+    GROW_WS,
     METHODS,
     SEARCHES,
     SEQUENCES,
@@ -78,8 +79,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="how the critic's new groups start: search (the new task's critic as "
                         "the search trained it) or fresh (drawn anew, as from scratch) "
                         f"(default: {_DEFAULTS.grow_critic})")
-    p.add_argument("--grow-fixed-w", action="store_true",
-                   help="keep w_new one-hot on the new groups after growth (default: it learns)")
+    p.add_argument("--grow-w", choices=GROW_WS, default=_DEFAULTS.grow_w,
+                   help="w_new after growth: one-hot (stays on the new groups, which alone learn, "
+                        "as from scratch) or learned (keeps learning and may mix in the frozen "
+                        f"old groups) (default: {_DEFAULTS.grow_w})")
     p.add_argument("--search-patience", type=count, default=_DEFAULTS.search_patience,
                    help="a gradient search still at success 0 after this many env steps gives "
                         "up and leaves its unused steps to growth; 0 never gives up "
@@ -107,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         method=args.method, search=args.search, search_steps=args.search_steps, threshold=args.threshold,
         grow_groups=args.grow_groups, grow_steps=args.grow_steps, grow_init=args.grow_init,
         grow_alpha=args.grow_alpha, grow_critic=args.grow_critic,
-        grow_learns_w=not args.grow_fixed_w,
+        grow_w=args.grow_w,
         search_patience=args.search_patience,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes, seed=args.seed, progress=not args.no_progress,

@@ -12,6 +12,7 @@ SEARCHES = ("gradient", "cmaes")
 GROW_INITS = ("fresh", "best")
 GROW_ALPHAS = ("reset", "search")
 GROW_CRITICS = ("fresh", "search")
+GROW_WS = ("one-hot", "learned")
 
 SEQUENCES: dict[str, tuple[str, ...]] = {
     # Continual World CW10, in its order.
@@ -41,21 +42,22 @@ class ExtendOptions:
     """New parameter groups per layer when the search fails; 0 never grows."""
     grow_steps: int = 100_000
     """SAC env steps for the new groups after growth, plus any the search left unused."""
-    grow_init: str = "best"
+    grow_init: str = "fresh"
     """How the actor's new groups start: ``fresh`` (drawn as a new network's layers, so the
     new task starts as from scratch) or ``best`` (Φ composed at the best subspace point, so it
     starts acting as that point)."""
-    grow_alpha: str = "search"
+    grow_alpha: str = "reset"
     """The new task's temperature after growth: ``reset`` (``init_alpha``, as from scratch) or
     ``search`` (where the gradient search left it)."""
-    grow_critic: str = "search"
+    grow_critic: str = "fresh"
     """How the critic's new groups start: ``search`` (the new task's own critic as the gradient
     search trained it, on the subspace point's behaviour and temperature) or ``fresh`` (drawn
     anew, as from scratch; the replay buffer is kept either way)."""
-    grow_learns_w: bool = True
-    """Whether w_new keeps learning after growth (it can then mix the frozen old groups into
-    the new task's actor and critic); False keeps it one-hot on the new groups."""
-    search_patience: int = 0
+    grow_w: str = "one-hot"
+    """w_new after growth: ``one-hot`` (it stays on the new groups, so they alone learn, as a
+    network from scratch) or ``learned`` (it keeps learning, and can mix the frozen old groups
+    into the new task's actor and critic)."""
+    search_patience: int = 5_000
     """A gradient search whose success is still 0 after this many env steps (candidates
     included) gives up, and growth gets its unused steps; 0 never gives up early."""
     eval_every: int = 5_000
@@ -86,6 +88,7 @@ def validate(o: ExtendOptions) -> ExtendOptions:
         (o.grow_alpha in GROW_ALPHAS, f"--grow-alpha must be one of {', '.join(GROW_ALPHAS)}"),
         (o.grow_critic in GROW_CRITICS,
          f"--grow-critic must be one of {', '.join(GROW_CRITICS)}"),
+        (o.grow_w in GROW_WS, f"--grow-w must be one of {', '.join(GROW_WS)}"),
         (o.search_patience >= 0, "--search-patience must be >= 0"),
         (o.eval_every >= 1, "--eval-every must be >= 1"),
         (o.eval_episodes is None or o.eval_episodes >= 1, "--eval-episodes must be >= 1"),

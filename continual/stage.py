@@ -117,8 +117,8 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
     log_alpha = found.log_alpha if opts.grow_alpha == "search" else math.log(agent.cfg.init_alpha)
     freeze_old_groups(actor, k)
     freeze_old_groups(critic, k)
-    # with grow_learns_w off, w_new stays one-hot: the new groups alone learn, as from scratch
-    view = task_view(agent.cfg, actor, critic, w, log_alpha, learns_w=opts.grow_learns_w)
+    # one-hot w_new: the new groups alone learn, as a network from scratch
+    view = task_view(agent.cfg, actor, critic, w, log_alpha, learns_w=opts.grow_w == "learned")
 
     steps = opts.grow_steps + (opts.search_steps - found.steps if found.gave_up_at else 0)
     return _train_view(view, found, steps, opts, scorer, make_learner, bar, on_point,

@@ -187,7 +187,7 @@ def test_a_failing_search_gives_up_and_growth_gets_its_steps(smoke, tmp_path):
     record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "200",
                      "--search-patience", "60", "--eval-every", "60", "--threshold", "1",
                      "--grow-steps", "60", "--grow-init", init, "--grow-alpha", alpha,
-                     "--grow-fixed-w")
+                     "--grow-w", "one-hot")
     stage = record["stages"][0]
     assert stage["decision"] == "grown"
     # success 0 at the first evaluation past the patience: the search stops there, and
@@ -195,7 +195,7 @@ def test_a_failing_search_gives_up_and_growth_gets_its_steps(smoke, tmp_path):
     assert stage["search"]["gave_up_at"] == stage["search"]["steps"] == 60
     assert stage["growth"]["steps"] == 200 and stage["steps"] == 260
     assert record["options"]["grow_init"] == init and record["options"]["grow_alpha"] == alpha
-    # --grow-fixed-w: 140 updates later w_new is still one-hot on the new group
+    # --grow-w one-hot: 140 updates later w_new is still one-hot on the new group
     assert all(p["w"] == [0.0, 0.0, 1.0] for p in stage["growth"]["curve"])
     assert _agent_state(tmp_path / "ext")["composition"][2].tolist() == [0.0, 0.0, 1.0]
     assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
@@ -536,7 +536,8 @@ def test_extend_learns_on_a_base_whose_loss_starts_above_epsilon(smoke, tmp_path
     out = tmp_path / "ext"
     record = _extend(base, out, "--new-task", "reach-wall-v3", "--search-steps", "120",
                      "--grow-steps", "120", "--eval-every", "40", "--threshold", "1",
-                     "--eval-episodes", "1")
+                     "--eval-episodes", "1", "--search-patience", "0", "--grow-w", "learned")
+    # (w_new learns after growth here, so that its moving shows growth's updates work)
     # --no-progress still says what happens: a line per phase and per evaluation, in order
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("[1/1] reach-wall")]
     said = [ln.split(": ", 1)[1].split(" ")[0] for ln in lines]

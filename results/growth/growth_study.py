@@ -25,6 +25,7 @@ runs nothing and reports (and keeps the records of) the runs that have finished.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import shutil
@@ -37,18 +38,21 @@ from continual.report import Curve, forward_transfer, reference_curve, steps_to
 
 RECIPES: dict[str, list[str]] = {
     # a fresh actor group and temperature, as from scratch; a failing search stops at 5k
-    "fresh": ["--grow-init", "fresh", "--grow-alpha", "reset", "--search-patience", "5000"],
+    "fresh": ["--grow-init", "fresh", "--grow-alpha", "reset", "--grow-critic", "search",
+              "--grow-w", "learned", "--search-patience", "5000"],
     # paco's growth before this study: start at Φ w*, keep the search's α, search it all
-    "best": ["--grow-init", "best", "--grow-alpha", "search", "--search-patience", "0"],
+    "best": ["--grow-init", "best", "--grow-alpha", "search", "--grow-critic", "search",
+             "--grow-w", "learned", "--search-patience", "0"],
     # as fresh, and w_new stays one-hot: the new groups alone learn, as a network from scratch
-    "fresh-fixed-w": ["--grow-init", "fresh", "--grow-alpha", "reset", "--search-patience", "5000",
-                      "--grow-fixed-w"],
+    "fresh-fixed-w": ["--grow-init", "fresh", "--grow-alpha", "reset", "--grow-critic", "search",
+                      "--grow-w", "one-hot", "--search-patience", "5000"],
     # the best point's start, but a fresh α and the early stop
-    "best-reset": ["--grow-init", "best", "--grow-alpha", "reset", "--search-patience", "5000"],
+    "best-reset": ["--grow-init", "best", "--grow-alpha", "reset", "--grow-critic", "search",
+                   "--grow-w", "learned", "--search-patience", "5000"],
     # everything new starts as from scratch: actor and critic groups, α, and w_new one-hot;
     # only the replay buffer (the search's transitions) is kept
     "scratch": ["--grow-init", "fresh", "--grow-alpha", "reset", "--grow-critic", "fresh",
-                "--search-patience", "5000", "--grow-fixed-w"],
+                "--grow-w", "one-hot", "--search-patience", "5000"],
 }
 THRESHOLD = 0.8
 
@@ -208,9 +212,11 @@ def main() -> None:
     rows = []
     for seed in seeds:  # every task and recipe at the first seed before any at the next
         for task in tasks:
-            try:
-                ref_dirs = [reference(task, s, a) for s in ref_seeds]
-            except NotRun:
+            ref_dirs = []
+            for ref_seed in ref_seeds:  # --report-only uses the references that have finished
+                with contextlib.suppress(NotRun):
+                    ref_dirs.append(reference(task, ref_seed, a))
+            if not ref_dirs:
                 continue
             for recipe in recipes:
                 try:
