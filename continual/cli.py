@@ -143,15 +143,14 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_grid(task: str, reference: Curve, opts: ExtendOptions) -> None:
-    """Forward transfer takes the reference at the stage's evaluation steps: refuse, before any
-    training, a reference that lacks one of them."""
-    steps = {x for x, _ in reference}
-    if not steps:
-        raise PacoError(f"the --reference run of {task} has no evaluations")
-    span = min(opts.budget, int(max(steps)))
-    missing = next((x for x in range(opts.eval_every, span + 1, opts.eval_every)
-                    if x not in steps), None)
-    if missing is not None:
-        raise PacoError(f"the --reference run of {task} has no evaluation at step {missing:,}, "
-                        f"where the stage evaluates (--eval-every {opts.eval_every}); forward "
-                        "transfer needs the reference on the same steps")
+    """Forward transfer takes the reference at the stage's evaluation steps
+    (`continual.report.matched_curves`): refuse, before any training, a reference that lacks
+    one of them."""
+    from continual.report import matched_curves
+
+    planned = [(float(x), 0.0) for x in range(0, opts.budget + 1, opts.eval_every)]
+    try:
+        matched_curves(planned, reference, opts.budget)
+    except ValueError as e:
+        raise PacoError(f"the --reference run of {task}: {e} (--eval-every "
+                        f"{opts.eval_every})") from None
