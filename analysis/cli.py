@@ -73,11 +73,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     views.add_argument("--curves", action="store_true",
                        help="mean success against env steps with a ± std band (Figure 5), "
                             "and per task for up to 10 tasks")
-    views.add_argument("--continual", type=Path, metavar="PATH",
-                       help="forgetting matrix, K over the stages and the new tasks' curves, "
-                            "from a `paco extend` report: extension.json, or the folder or "
-                            "checkpoint beside it; one-task runs in --runs are drawn beside "
-                            "the stages of their task, as from-scratch references")
+    views.add_argument("--continual", type=Path, nargs="+", metavar="PATH",
+                       help="forgetting matrix, K over the stages, the new tasks' curves and "
+                            "Continual World's metrics, from a `paco extend` report: "
+                            "extension.json, or the folder or checkpoint beside it; one-task "
+                            "runs in --runs are drawn beside the stages of their task, as "
+                            "from-scratch references (several of a task: their mean); two or "
+                            "more reports (e.g. --method paco and finetune) are also drawn side "
+                            "by side in --out")
     views.add_argument("--paper", action="store_true",
                        help="the paper's Figures 7, 8(b), Table 6 as curves, Tables 4-8 as "
                             "Markdown and LaTeX, from its published numbers")
@@ -294,7 +297,7 @@ class _Planner:
         from paco.checkpoint import EXTENSION_FILE
 
         if self.args.continual is not None:
-            sources = [find_extension(self.args.continual)]
+            sources = [find_extension(path) for path in self.args.continual]
         else:  # under --all: reports beside the checkpoints, if any
             sources = [ck.run_dir / EXTENSION_FILE for ck in self.checkpoints({"continual"})
                        if (ck.run_dir / EXTENSION_FILE).exists()]
@@ -302,25 +305,39 @@ class _Planner:
                 self.skip("continual", f"no {EXTENSION_FILE} in the checkpoints' run folders "
                                        "(pass --continual PATH)")
                 return []
+        exts = [load_extension(source) for source in dict.fromkeys(sources)]
+        if len(exts) > 1 and self.args.out is None:
+            raise PacoError(f"--continual: {len(exts)} reports are compared side by side in "
+                            "--out DIR; give one")
+        if len({e.name for e in exts}) < len(exts):
+            raise PacoError("--continual: the reports' run folders must have different names "
+                            "(they name the reports' outputs)")
         references = self.references()
         jobs = []
-        for source in dict.fromkeys(sources):
-            ext = load_extension(source)
-            out = self.args.out or ext.path.parent / "analysis"
+        for ext in exts:
+            out = ext.path.parent / "analysis" if self.args.out is None else (
+                self.args.out / ext.name if len(exts) > 1 else self.args.out)
             jobs.append(_Job(out, functools.partial(continual.write, ext, references=references)))
+        if len(exts) > 1:
+            jobs.append(_Job(self.args.out, functools.partial(continual.compare, exts,
+                                                              references=references)))
         return jobs
 
     def references(self) -> dict[str, Curve]:
         """The from-scratch curves among ``--runs``: each one-task run folder's success
         against its env steps, by task (drawn beside an extension stage of that task)."""
         from analysis.loader import find_runs
-        from continual.report import reference_curve
+        from continual.report import mean_curve, reference_curve
 
         if not self.args.runs:
             return {}
-        curves = {}
+        curves: dict[str, list[Curve]] = {}
         for run in find_runs(self.args.runs):
             if len(run.tasks) == 1:
                 task, curve = reference_curve(run.path)
-                curves[task] = curve
-        return curves
+                curves.setdefault(task, []).append(curve)
+        for task, found in curves.items():
+            if len(found) > 1:
+                print(f"note: {task}: the mean of {len(found)} from-scratch runs is its reference",
+                      file=sys.stderr)
+        return {task: mean_curve(found) for task, found in curves.items()}

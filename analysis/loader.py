@@ -270,6 +270,10 @@ class Stage:
     then the growth's."""
     growth_start: int | None = None
     """The learning env steps at which Φ grew (the search's steps); None if it did not."""
+    policy_floats: int | None = None
+    """Floats of all tasks' policies (Φ and W) after the stage; None if the report predates it."""
+    forward_transfer: float | None = None
+    """The stage's forward transfer as ``paco extend`` measured it (None without a reference)."""
 
 
 @dataclass(frozen=True)
@@ -287,6 +291,15 @@ class Extension:
     budget: int = 0
     """Learning env steps a stage may use (search + growth), over which forward transfer is
     measured; 0 if the report does not say."""
+    method: str = "paco"
+    """``paco`` or ``finetune`` (``paco extend --method``)."""
+    base_policy_floats: int | None = None
+    """Floats of the base's policies (Φ and W); None if the report predates it."""
+
+    @property
+    def name(self) -> str:
+        """The run folder the report is in, which names it in tables and titles."""
+        return self.path.parent.name
 
 
 def find_extension(path: Path) -> Path:
@@ -323,10 +336,13 @@ def load_extension(path: Path) -> Extension:
     try:
         budget = int(options.get("search_steps", 0)) + (
             int(options.get("grow_steps", 0)) if options.get("grow_groups", 1) else 0)
+        floats = None if data.get("base_policy_floats") is None else int(data["base_policy_floats"])
     except (TypeError, ValueError):
-        raise PacoError(f"{file}: options.search_steps and grow_steps must be numbers") from None
+        raise PacoError(f"{file}: options.search_steps, grow_steps and base_policy_floats must "
+                        "be numbers") from None
     return Extension(file, stages, tasks, labels, success,
-                     Path(base) if isinstance(base, str) else None, budget)
+                     Path(base) if isinstance(base, str) else None, budget,
+                     method=str(options.get("method", "paco")), base_policy_floats=floats)
 
 
 def trained_groups(run_dir: Path) -> int | None:
@@ -373,6 +389,9 @@ def _stage(file: Path, i: int, s: Any) -> Stage:
             num_groups_after=int(_need(file, s, "k_after", where)),
             curve=tuple((int(p["steps"]), float(p["success"])) for p in points),
             growth_start=int(search.get("steps", 0)) if growth else None,
+            policy_floats=None if s.get("policy_floats") is None else int(s["policy_floats"]),
+            forward_transfer=(None if s.get("forward_transfer") is None
+                              else float(s["forward_transfer"])),
         )
     except (TypeError, ValueError, KeyError, AttributeError) as e:
         raise PacoError(f"{file}: {where} has a value of the wrong type ({e})") from None

@@ -25,7 +25,7 @@ import torch
 from tqdm import tqdm
 
 from continual.options import ExtendOptions
-from continual.report import Curve, forward_transfer, matched_curves
+from continual.report import Curve, forward_transfer, matched_curves, sequence_metrics
 from continual.sac import TaskLearner
 from continual.scoring import PointHook, Scorer
 from continual.stage import StageOutcome, learn_task
@@ -212,6 +212,11 @@ def _stage_curve(outcome: StageOutcome) -> Curve:
     return [(p["steps"], p["success"]) for p in points]
 
 
+def policy_floats(agent: MultiTaskSAC) -> int:
+    """Floats that the policies of all tasks take: the actor's parameters (Φ) and W."""
+    return sum(p.numel() for p in agent.actor.parameters()) + agent.composition.numel()
+
+
 def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episodes: int,
                   k_before: int, eval_steps: int) -> dict[str, Any]:
     found, growth = outcome.found, outcome.growth
@@ -221,6 +226,7 @@ def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episode
         "threshold": opts.threshold,
         "k_before": k_before,
         "k_after": int(outcome.agent.composition.shape[1]),
+        "policy_floats": policy_floats(outcome.agent),
         "search": {
             "strategy": opts.search,
             "candidates": found.candidates,
@@ -344,6 +350,7 @@ def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
     record: dict[str, Any] = {
         "base_checkpoint": str(base.file),
         "base_tasks": tasks,
+        "base_policy_floats": policy_floats(agent),
         "new_tasks": new_tasks,
         "options": asdict(opts),
         "eval_seed": EVAL_SEED,
@@ -375,6 +382,7 @@ def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         record["stages"].append(stage)
         matrix_rows.append([*map(float, after), *([None] * (len(new_tasks) - i - 1))])
         record["forgetting_matrix"]["stages"].append(task)
+        record["metrics"] = sequence_metrics(**record["forgetting_matrix"])
         if references:
             record["forward_transfer"] = _transfer_summary(record["stages"])
 

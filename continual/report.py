@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from paco.checkpoint import CONFIG_FILE, METRICS_FILE
-from paco.envs import resolve_task
+from paco.envs import resolve_task, short_name
 from paco.errors import PacoError
 
 Curve = list[tuple[float, float]]
@@ -80,6 +80,34 @@ def forward_transfer(curve: Curve, reference: Curve, budget: float) -> float | N
     if ref >= 1.0:
         return None
     return (auc(ours, span) - ref) / (1.0 - ref)
+
+
+def mean_curve(curves: list[Curve]) -> Curve:
+    """Several runs' mean success at the steps where every one of them was evaluated (one
+    curve: itself)."""
+    common = set.intersection(*({x for x, _ in c} for c in curves))
+    return [(x, sum(dict(c)[x] for c in curves) / len(curves)) for x in sorted(common)]
+
+
+def sequence_metrics(tasks: list[str], stages: list[str],
+                     success: list[list[float | None]]) -> dict[str, Any]:
+    """Continual World's average success and forgetting, from a forgetting matrix.
+
+    ``success[i][j]`` is task j's success after row i: row 0 is the base, row i the end of
+    stage ``stages[i]`` (None where the task was not yet learned). A task's forgetting is its
+    success at the end of its own stage (a base task: the base's) minus its success after the
+    last stage; average success is the mean over all tasks after the last stage."""
+    final = success[-1]
+    forgetting = {}
+    for j, task in enumerate(tasks):
+        learned = stages.index(task) if task in stages else 0
+        before, after = success[learned][j], final[j]
+        forgetting[task] = None if before is None or after is None else before - after
+    measured = [v for v in final if v is not None]
+    drops = [v for v in forgetting.values() if v is not None]
+    return {"average_success": sum(measured) / len(measured) if measured else None,
+            "forgetting": forgetting,
+            "mean_forgetting": sum(drops) / len(drops) if drops else None}
 
 
 def reference_curve(run_dir: Path) -> tuple[str, Curve]:
@@ -157,7 +185,8 @@ def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
         f"  new task:     success {stage['success']:.2f} as `paco eval` measures it "
         f"({stage['episodes']} episodes{_distinct(stage)}, not the ones the search scored)",
         f"  env steps:    {stage['steps']} learning + {stage['eval_steps']} in evaluations",
-        f"  K:            {stage['k_before']} -> {stage['k_after']}",
+        f"  K:            {stage['k_before']} -> {stage['k_after']}"
+        + (f" ({stage['policy_floats']:,} policy floats)" if "policy_floats" in stage else ""),
         f"  forgetting:   max |Δaction| on the old tasks = {old['max_abs_action_diff']:g} "
         f"({old['probe_observations']} probe observations; "
         + ", ".join(f"{k} {v:g}" for k, v in old["action_diff_by_path"].items()) + ")",
@@ -181,6 +210,10 @@ def format_report(record: dict[str, Any]) -> str:
     parts = [format_stage(s, i + 1, len(stages)) for i, s in enumerate(stages)]
     drift = max((s["old_tasks"]["max_abs_action_diff"] for s in stages), default=0.0)
     summary = [f"forgetting over all stages: max |Δaction| = {drift:g}"]
+    if metrics := record.get("metrics"):
+        drops = ", ".join(f"{short_name(t)} {_pct(v)}" for t, v in metrics["forgetting"].items())
+        summary.append(f"after the last stage: average success {_pct(metrics['average_success'])}"
+                       f"; forgetting (success drop) {drops}")
     if record.get("forward_transfer"):
         summary.append(f"mean forward transfer: {_pct(record['forward_transfer']['mean'])}")
     summary += [f"extended checkpoint: {record['checkpoint']}",

@@ -304,13 +304,67 @@ def test_continual_views(tmp_path, capsys):
     assert rc == 0
     names = [Path(p).name for p in printed]
     assert names == ["forgetting.png", "forgetting.pdf", "forgetting.csv", "groups.png", "groups.pdf",
-                     "new_tasks.png", "new_tasks.pdf"]
+                     "new_tasks.png", "new_tasks.pdf", "metrics.md", "metrics.csv"]
     for path in printed:
         check_file(Path(path))
     table = pd.read_csv(run / "analysis" / "forgetting.csv", index_col=0)
     assert list(table.index) == ["base", "drawer-close-v3", "window-open-v3", "button-press-v3"]
     assert table.loc["window-open-v3", "drawer-close-v3"] == 60.0
     assert np.isnan(table.loc["drawer-close-v3", "window-open-v3"])
+
+    # Continual World's metrics: forgetting = success at the end of the task's own stage (the
+    # base's for a base task) minus success after the last stage.
+    metrics = pd.read_csv(run / "analysis" / "metrics.csv", index_col="task")
+    assert metrics.loc["reach-v3", "learned_in"] == "base"
+    assert metrics.loc["reach-v3", "forgetting"] == pytest.approx(1.0 - 0.9)
+    assert metrics.loc["door-open-v3", "forgetting"] == pytest.approx(0.0)
+    assert metrics.loc["drawer-close-v3", "forgetting"] == pytest.approx(0.9 - 0.6)
+    assert metrics.loc["button-press-v3", "forgetting"] == pytest.approx(0.0)
+    text = (run / "analysis" / "metrics.md").read_text()
+    assert f"Average success after the last stage: {(0.9 + 0.8 + 0.6 + 0.7 + 0.2) / 5:.2f}" in text
+    assert "| window-open-v3 | 4 | – |" in text  # K after each stage; floats unknown to this report
+
+
+def test_sequence_metrics_match_continual_worlds_definitions():
+    from continual.report import sequence_metrics
+
+    m = sequence_metrics(["a", "b", "c"], ["base", "b", "c"],
+                         [[0.5, None, None], [0.4, 1.0, None], [0.3, 0.2, 0.9]])
+    assert m["forgetting"] == pytest.approx({"a": 0.2, "b": 0.8, "c": 0.0})
+    assert m["average_success"] == pytest.approx((0.3 + 0.2 + 0.9) / 3)
+    assert m["mean_forgetting"] == pytest.approx(1.0 / 3)
+
+
+def test_two_reports_side_by_side(tmp_path, capsys):
+    """PaCo and the fine-tuning baseline on one sequence: both forgetting matrices in one
+    figure, and a table of both methods' metrics."""
+    runs = {}
+    for name, method, drop in (("seq-paco", "paco", 0.0), ("seq-finetune", "finetune", 0.5)):
+        report = json.loads(json.dumps(EXTENSION))
+        report["options"] = {"method": method, "search_steps": 200, "grow_steps": 400}
+        report["base_policy_floats"] = 1000
+        for i, stage in enumerate(report["stages"]):
+            stage["policy_floats"] = 1000 + 300 * (stage["k_after"] - 3) + i
+        report["forgetting_matrix"]["success"][-1][0] -= drop  # reach forgotten by finetune
+        runs[name] = tmp_path / name
+        runs[name].mkdir()
+        (runs[name] / "extension.json").write_text(json.dumps(report))
+    rc, _, err = analyze(capsys, "--continual", str(runs["seq-paco"]), str(runs["seq-finetune"]))
+    one_line_error(rc, err, "2 reports are compared side by side in --out DIR")
+
+    out = tmp_path / "both"
+    rc, printed, _ = analyze(capsys, "--continual", str(runs["seq-paco"]),
+                             str(runs["seq-finetune"]), "--out", str(out))
+    assert rc == 0
+    for name in ("comparison_forgetting.png", "comparison_new_tasks.png", "comparison.md",
+                 "seq-paco/forgetting.png", "seq-finetune/metrics.md"):
+        assert str(out / name) in printed
+        check_file(out / name)
+    table = markdown_cells(out / "comparison.md")
+    assert [table["forgetting: reach"][k] for k in ("seq-paco (paco)", "seq-finetune (finetune)")] \
+        == ["0.10", "0.60"]
+    assert table["K after the last stage"]["seq-paco (paco)"] == "4"
+    assert table["policy floats after the last stage"]["seq-finetune (finetune)"] == "1,302"
 
 
 def test_new_task_curves_read_search_and_growth_and_draw_references_from_runs(tmp_path, capsys):

@@ -436,6 +436,20 @@ def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path)
     assert paco.load(out).tasks == tasks
     assert len(run_checkpoints(out)) == 1
 
+    # Continual World's metrics from the matrix, and PaCo's price in floats: each grown group
+    # adds one copy of every compositional layer's weights and biases to the actor's Φ
+    metrics = record["metrics"]
+    assert metrics["forgetting"] == pytest.approx(
+        {t: [rows[0], rows[0], rows[1], rows[2]][j][j] - rows[2][j] for j, t in enumerate(tasks)})
+    assert metrics["average_success"] == pytest.approx(sum(rows[2]) / 4)
+    ext = _agent_state(out)
+    actor = sum(t.numel() for n, t in ext.items() if n.startswith("actor."))
+    assert record["stages"][-1]["policy_floats"] == actor + 4 * 4  # Φ (K = 4) + W (4 × 4)
+    base = _agent_state(smoke)
+    per_group = sum(t[0].numel() for n, t in base.items() if n.startswith("actor."))
+    assert record["base_policy_floats"] == 2 * per_group + 2 * 2  # Φ (K = 2) + W (2 × 2)
+    assert record["stages"][0]["policy_floats"] == 3 * per_group + 3 * 3
+
     # paco analyze reads the report as paco extend wrote it
     assert main(["analyze", "--continual", str(out)]) == 0
     table = np.genfromtxt(out / "analysis" / "forgetting.csv", delimiter=",", skip_header=1)[:, 1:]

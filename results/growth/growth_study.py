@@ -34,7 +34,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from continual.report import Curve, forward_transfer, reference_curve, steps_to
+from continual.report import Curve, forward_transfer, mean_curve, reference_curve, steps_to
 
 RECIPES: dict[str, list[str]] = {
     # a fresh actor group and temperature, as from scratch; a failing search stops at 5k
@@ -135,12 +135,6 @@ def extension(task: str, recipe: str, seed: int, ref: Path, a: argparse.Namespac
 def stage_curve(stage: dict) -> Curve:
     growth = stage["growth"]["curve"] if stage["growth"] else []
     return [(p["steps"], p["success"]) for p in stage["search"]["curve"] + growth]
-
-
-def mean_curve(curves: list[Curve]) -> Curve:
-    """The references' mean success at the steps where every one of them was evaluated."""
-    common = set.intersection(*({x for x, _ in c} for c in curves))
-    return [(x, statistics.mean(dict(c)[x] for c in curves)) for x in sorted(common)]
 
 
 def row(task: str, recipe: str, seed: int, folder: Path, refs: list[Curve], budget: int) -> dict:
