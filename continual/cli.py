@@ -41,6 +41,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                       help="a Meta-World task to learn (repeatable: learned in the given order)")
     what.add_argument("--sequence", choices=sorted(SEQUENCES),
                       help="a named task sequence: cw10 is Continual World's CW10 order")
+    what.add_argument("--resume", type=Path, metavar="OUT",
+                      help="continue an interrupted `paco extend` run folder: the tasks its "
+                           "report planned and did not finish, with its options, from its last "
+                           "finished stage")
     p.add_argument("--checkpoint", type=Path,
                    help="checkpoint file, run folder, or shipped base (transfer, quick); default: your "
                         "newest run under checkpoints/, else the shipped transfer base")
@@ -102,7 +106,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from continual.extend import default_out, extend, load_base, new_task_list
-    from continual.report import format_report, reference_curve
+    from continual.report import format_report
     from paco.checkpoint import DEFAULT_ROOT, default_checkpoint, resolve_checkpoint
     from paco.config import MAX_GROUPS
 
@@ -116,6 +120,8 @@ def run(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes, seed=args.seed, progress=not args.no_progress,
         tensorboard=not args.no_tensorboard,
     ))
+    if args.resume is not None:
+        return _resume(args, opts)
     file = resolve_checkpoint(args.checkpoint or default_checkpoint(), best=args.best)
     print(f"checkpoint: {file}", flush=True)
     base = load_base(file)
@@ -129,17 +135,51 @@ def run(args: argparse.Namespace) -> int:
         raise PacoError(f"K could grow from {base.config.agent.num_groups} to {most} over "
                         f"{len(tasks)} stage(s), past the limit of {MAX_GROUPS}; lower "
                         "--grow-groups or add fewer tasks")
-    references = dict(reference_curve(r) for r in args.reference)
+    references, runs = _references(args.reference)
     for task, curve in references.items():
         if task not in tasks:
             raise PacoError(f"a --reference run trains {task}, which is not one of the new tasks")
         _check_grid(task, curve, opts)
     out = args.out or default_out(base, tasks, opts.seed, DEFAULT_ROOT)
     print(f"output: {out}", flush=True)
-    record = extend(base, tasks, out, opts, references)
+    record = extend(base, tasks, out, opts, references, runs)
     print()
     print(format_report(record))
     return 0
+
+
+def _resume(args: argparse.Namespace, given: ExtendOptions) -> int:
+    """``--resume OUT``: the report's options and tasks; any other choice is an error."""
+    from dataclasses import fields
+
+    from continual.extend import resume
+    from continual.report import format_report
+
+    for flag in ("checkpoint", "out"):
+        if getattr(args, flag) is not None:
+            raise PacoError(f"--resume continues in OUT from its own checkpoint; leave out --{flag}")
+    if args.best:
+        raise PacoError("--resume continues from OUT's last finished stage; leave out --best")
+    for f in fields(ExtendOptions):
+        if f.name not in ("progress", "tensorboard") and getattr(given, f.name) != getattr(_DEFAULTS, f.name):
+            raise PacoError(f"--resume keeps the options in {args.resume}/extension.json; leave "
+                            f"out --{f.name.replace('_', '-')}")
+    references, runs = _references(args.reference)
+    record = resume(args.resume, references, runs, given.progress, given.tensorboard)
+    print()
+    print(format_report(record))
+    return 0
+
+
+def _references(runs: list[Path]) -> tuple[dict[str, Curve], dict[str, Path]]:
+    """The --reference runs' curves and folders, by task (a later run of a task wins)."""
+    from continual.report import reference_curve
+
+    curves, folders = {}, {}
+    for run in runs:
+        task, curves[task] = reference_curve(run)
+        folders[task] = run
+    return curves, folders
 
 
 def _check_grid(task: str, reference: Curve, opts: ExtendOptions) -> None:

@@ -14,6 +14,7 @@ The old checkpoint is only read. The result is a new run folder that ``paco.load
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -24,8 +25,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from continual.options import ExtendOptions
-from continual.report import Curve, forward_transfer, matched_curves, sequence_metrics
+from continual.options import ExtendOptions, validate
+from continual.report import (
+    Curve,
+    forward_transfer,
+    matched_curves,
+    reference_curve,
+    sequence_metrics,
+)
 from continual.sac import TaskLearner
 from continual.scoring import PointHook, Scorer
 from continual.stage import StageOutcome, learn_task
@@ -38,6 +45,7 @@ from paco.checkpoint import (
     checkpoint_dir,
     checkpoint_payload,
     load_checkpoint,
+    restore_rng,
     run_dir_of,
     save_step_checkpoint,
     seed_everything,
@@ -257,14 +265,14 @@ def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episode
     return record
 
 
-def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base: Base,
+def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base_file: Path,
                record: dict[str, Any]) -> None:
     """Write the latest stage's checkpoint (replacing the previous one), config.json and
     extension.json."""
     path = save_step_checkpoint(out, payload, keep=1)
     atomic_write_json(out / CONFIG_FILE, run_record(config, list(config.env.tasks), "cpu") | {
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "extended_from": str(base.file),
+        "extended_from": str(base_file),
     })
     record["checkpoint"] = str(path)
     atomic_write_json(out / EXTENSION_FILE, record)
@@ -323,49 +331,108 @@ def _learn_stage(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], tas
 
 
 def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
-           references: dict[str, Curve] | None = None) -> dict[str, Any]:
+           references: dict[str, Curve] | None = None,
+           reference_runs: dict[str, Path] | None = None) -> dict[str, Any]:
     """Learn ``new_tasks`` one after another and write the run folder ``out``.
 
-    Returns the extension record (what ``extension.json`` holds).
+    ``references`` are the new tasks' from-scratch curves, read from ``reference_runs``
+    (recorded so that `resume` finds them). Returns the extension record (what
+    ``extension.json`` holds).
     """
-    references = references or {}
     prepare_out(out, base)
-    with run_logger(out, LogConfig(tensorboard=opts.tensorboard)) as logger:
-        return _extend(base, new_tasks, out, opts, references, logger)
-
-
-def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
-            references: dict[str, Curve], logger: RunLogger) -> dict[str, Any]:
-    """`extend`'s stages, logging their curves to ``logger``."""
     np_rng = seed_everything(opts.seed)
-    agent, config, tasks = base.agent, base.config, base.tasks
-    episodes = opts.eval_episodes or config.eval_episodes
-    batch = max(1, config.agent.batch_size // len(tasks))
-    budget = opts.budget
-    capacity = max(1, min(replay_capacity(config, len(tasks)), budget))
-    all_tasks = tasks + new_tasks
-
-    success, probe = success_table(agent, config, tasks, episodes)
-    matrix_rows = [[*map(float, success), *([None] * len(new_tasks))]]
+    episodes = opts.eval_episodes or base.config.eval_episodes
+    success, probe = success_table(base.agent, base.config, base.tasks, episodes)
     record: dict[str, Any] = {
         "base_checkpoint": str(base.file),
-        "base_tasks": tasks,
-        "base_policy_floats": policy_floats(agent),
+        "base_tasks": base.tasks,
+        "base_policy_floats": policy_floats(base.agent),
         "new_tasks": new_tasks,
         "options": asdict(opts),
+        "references": {t: str(r) for t, r in (reference_runs or {}).items()},
         "eval_seed": EVAL_SEED,
-        "eval_distinct_episodes": distinct_episodes(episodes, config.env.goals,
-                                                    config.eval_init_noise),
+        "eval_distinct_episodes": distinct_episodes(episodes, base.config.env.goals,
+                                                    base.config.eval_init_noise),
         "stages": [],
-        "forgetting_matrix": {"tasks": all_tasks, "stages": ["base"], "success": matrix_rows},
+        "forgetting_matrix": {"tasks": base.tasks + new_tasks, "stages": ["base"],
+                              "success": [[*map(float, success), *([None] * len(new_tasks))]]},
         "report": str(out / EXTENSION_FILE),
     }
-    env_steps, updates = int(base.ckpt["env_steps"]), int(base.ckpt["updates"])
-    _log_success(logger, env_steps, tasks, success, int(agent.composition.shape[1]))
-    for i, task in enumerate(new_tasks):
+    with run_logger(out, LogConfig(tensorboard=opts.tensorboard)) as logger:
+        _log_success(logger, int(base.ckpt["env_steps"]), base.tasks, success,
+                     int(base.agent.composition.shape[1]))
+        return _stages(base, record, opts, references or {}, logger, np_rng, (success, probe))
+
+
+def resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Path],
+           progress: bool, tensorboard: bool) -> dict[str, Any]:
+    """Continue the stages that ``out``'s report planned and did not finish, from the
+    checkpoint of its last finished stage (its random streams included, so a resumed
+    sequence learns as the uninterrupted one would have). The report's options are kept;
+    ``reference_runs`` add to (or replace) the ones it recorded."""
+    file = out / EXTENSION_FILE
+    try:
+        record = json.loads(file.read_text())
+        opts = validate(ExtendOptions(**record["options"] | {"progress": progress,
+                                                             "tensorboard": tensorboard}))
+        planned, done = list(record["new_tasks"]), [s["task"] for s in record["stages"]]
+    except FileNotFoundError:
+        raise PacoError(f"--resume {out}: no {EXTENSION_FILE}; it is not a paco extend "
+                        "run folder") from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise PacoError(f"--resume {out}: {EXTENSION_FILE} is not a readable report ({e})") from None
+    if planned[:len(done)] != done:
+        raise PacoError(f"--resume {out}: its stages {done} are not the start of its planned "
+                        f"tasks {planned}")
+    if len(done) == len(planned):
+        raise PacoError(f"--resume {out}: every planned task is learned ({', '.join(planned)}); "
+                        f"to add more, run `paco extend --checkpoint {out} --new-task TASK`")
+    if not done:
+        raise PacoError(f"--resume {out}: no stage finished, so nothing was saved to resume "
+                        "from; start it again with a new --out")
+    current = load_base(out)
+    recorded = {t: Path(r) for t, r in record.get("references", {}).items()}
+    for task, run in recorded.items():
+        if task not in references and task in planned[len(done):]:
+            if run.exists():
+                references[task], reference_runs[task] = reference_curve(run)[1], run
+            else:
+                print(f"note: the reference of {task}, {run}, is gone; no forward transfer "
+                      "for it", file=sys.stderr)
+    record["references"] = {t: str(r) for t, r in (recorded | reference_runs).items()}
+    print(f"resuming {out}: {len(done)} of {len(planned)} stages done; next: "
+          f"{planned[len(done)]}", flush=True)
+    np_rng = np.random.default_rng()
+    restore_rng(current.ckpt["rng"], np_rng)
+    episodes = opts.eval_episodes or current.config.eval_episodes
+    with torch.random.fork_rng():  # the tables draw nothing, but the streams stay as saved
+        success, probe = success_table(current.agent, current.config, current.tasks, episodes)
+    with run_logger(out, LogConfig(tensorboard=opts.tensorboard)) as logger:
+        return _stages(current, record, opts, references, logger, np_rng, (success, probe))
+
+
+def _stages(current: Base, record: dict[str, Any], opts: ExtendOptions,
+            references: dict[str, Curve], logger: RunLogger, np_rng: np.random.Generator,
+            table: tuple[np.ndarray, torch.Tensor]) -> dict[str, Any]:
+    """Learn the record's new tasks that have no stage yet, starting from ``current`` (the
+    base, or the last finished stage's checkpoint) and its success ``table``; write the run
+    folder after each stage."""
+    out = Path(record["report"]).parent
+    planned = record["new_tasks"]
+    agent, config, tasks = current.agent, current.config, current.tasks
+    success, probe = table
+    base_tasks = len(record["base_tasks"])  # a stage's batch and buffer, as for the first one
+    episodes = opts.eval_episodes or config.eval_episodes
+    batch = max(1, config.agent.batch_size // base_tasks)
+    budget = opts.budget
+    capacity = max(1, min(replay_capacity(config, base_tasks), budget))
+    env_steps, updates = int(current.ckpt["env_steps"]), int(current.ckpt["updates"])
+    matrix_rows = record["forgetting_matrix"]["success"]
+    for i in range(len(record["stages"]), len(planned)):
+        task = planned[i]
         start = time.time()
         k_before = int(agent.composition.shape[1])
-        outcome, eval_steps = _learn_stage(agent, config, tasks, task, opts, i, len(new_tasks),
+        outcome, eval_steps = _learn_stage(agent, config, tasks, task, opts, i, len(planned),
                                            (capacity, batch, budget),
                                            _curve_logger(logger, task, env_steps))
 
@@ -380,10 +447,10 @@ def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
             stage.update(_transfer(task, _stage_curve(outcome), references[task], budget))
         stage["wall_time_s"] = round(time.time() - start, 1)
         record["stages"].append(stage)
-        matrix_rows.append([*map(float, after), *([None] * (len(new_tasks) - i - 1))])
+        matrix_rows.append([*map(float, after), *([None] * (len(planned) - i - 1))])
         record["forgetting_matrix"]["stages"].append(task)
         record["metrics"] = sequence_metrics(**record["forgetting_matrix"])
-        if references:
+        if references or record.get("forward_transfer"):
             record["forward_transfer"] = _transfer_summary(record["stages"])
 
         env_steps, updates = env_steps + outcome.steps, updates + outcome.updates
@@ -392,5 +459,5 @@ def _extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
         _log_success(logger, env_steps, tasks, success, int(agent.composition.shape[1]))
         payload = checkpoint_payload(agent, config, list(config.env.tasks), env_steps, updates,
                                      np_rng)
-        _write_run(out, payload, config, base, record)
+        _write_run(out, payload, config, Path(record["base_checkpoint"]), record)
     return record

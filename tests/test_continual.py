@@ -625,3 +625,42 @@ def test_growth_from_scratch_learns_update_for_update_as_a_new_one_group_sac():
             torch.testing.assert_close(mine.bias[3:], theirs.bias, rtol=0, atol=0)
     torch.testing.assert_close(grown.log_alpha, alone.log_alpha, rtol=0, atol=0)
     assert old_groups_equal(base.actor, grown.actor) and old_groups_equal(base.critic, grown.critic)
+
+
+def test_resume_continues_an_interrupted_sequence_as_if_never_stopped(smoke, tmp_path):
+    """A sequence killed during its second stage, then resumed, ends as the uninterrupted
+    one does: the same second stage, the same checkpoint, bit for bit."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    steps = ["--search-steps", "60", "--eval-every", "60", "--grow-steps", "60", "--threshold", "1"]
+    tasks = ["--new-task", "reach-wall-v3", "--new-task", "button-press-v3"]
+    whole = _extend(smoke, tmp_path / "whole", *tasks, *steps)
+
+    cut = tmp_path / "cut"
+    argv = [sys.executable, "-m", "paco.cli", "extend", "--checkpoint", str(smoke), "--out",
+            str(cut), "--no-progress", *tasks, *steps]
+    proc = subprocess.Popen(argv, env=os.environ | {"OMP_NUM_THREADS": "1"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    while not (cut / "extension.json").exists() and proc.poll() is None:
+        time.sleep(0.02)
+    proc.kill()  # the machine is lost during the second stage
+    proc.wait()
+    report = json.loads((cut / "extension.json").read_text())
+    assert [s["task"] for s in report["stages"]] == ["reach-wall-v3"], "killed too late"
+
+    # the report's options are kept: another one is refused
+    assert main(["extend", "--resume", str(cut), "--search-steps", "100"]) == 2
+    assert main(["extend", "--resume", str(cut), "--no-progress"]) == 0
+    resumed = json.loads((cut / "extension.json").read_text())
+    for key in ("forgetting_matrix", "metrics", "new_tasks", "base_checkpoint"):
+        assert resumed[key] == whole[key], key
+    for a, b in zip(resumed["stages"], whole["stages"], strict=True):
+        assert {k: v for k, v in a.items() if k != "wall_time_s"} == \
+            {k: v for k, v in b.items() if k != "wall_time_s"}
+    ours, theirs = _agent_state(cut), _agent_state(tmp_path / "whole")
+    assert ours.keys() == theirs.keys()
+    assert all(torch.equal(ours[k], theirs[k]) for k in ours)
+    assert main(["extend", "--resume", str(cut)]) == 2  # nothing left to learn
