@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -373,8 +373,12 @@ def resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Pa
     file = out / EXTENSION_FILE
     try:
         record = json.loads(file.read_text())
-        opts = validate(ExtendOptions(**record["options"] | {"progress": progress,
-                                                             "tensorboard": tensorboard}))
+        options = record["options"] | {"progress": progress, "tensorboard": tensorboard}
+        if unknown := sorted(set(options) - {f.name for f in fields(ExtendOptions)}):
+            raise PacoError(f"--resume {out}: its report was written by an older paco, with "
+                            f"options this one no longer has ({', '.join(unknown)}); start the "
+                            "remaining tasks with `paco extend --checkpoint` instead")
+        opts = validate(ExtendOptions(**options))
         planned, done = list(record["new_tasks"]), [s["task"] for s in record["stages"]]
     except FileNotFoundError:
         raise PacoError(f"--resume {out}: no {EXTENSION_FILE}; it is not a paco extend "

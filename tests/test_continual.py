@@ -664,3 +664,5 @@ def test_resume_continues_an_interrupted_sequence_as_if_never_stopped(smoke, tmp
     assert ours.keys() == theirs.keys()
     assert all(torch.equal(ours[k], theirs[k]) for k in ours)
     assert main(["extend", "--resume", str(cut)]) == 2  # nothing left to learn
+    assert main(["extend", "--resume", str(smoke)]) == 2  # a trained run, not an extension
+    assert main(["extend", "--resume", str(cut), "--checkpoint", str(smoke)]) == 2
