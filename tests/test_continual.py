@@ -232,6 +232,32 @@ def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_
             assert weight.abs().max() <= 1 / weight.shape[0] ** 0.5
 
 
+@pytest.mark.parametrize(("init", "alpha", "critic", "w"), [
+    ("fresh", "reset", "fresh", "one-hot"),   # scratch, the default
+    ("fresh", "reset", "search", "learned"),  # fresh
+    ("fresh", "reset", "search", "one-hot"),  # fresh-fixed-w
+    ("best", "search", "search", "learned"),  # best
+    ("best", "reset", "search", "learned"),   # best-reset
+])
+def test_every_growth_recipe_keeps_the_old_tasks_bit_identical(smoke, tmp_path, init, alpha,
+                                                               critic, w):
+    """The growth study's recipes, each with search and growth updates: the old tasks'
+    groups, W rows and actions are unchanged."""
+    record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "60",
+                     "--search-patience", "0", "--eval-every", "60", "--threshold", "1",
+                     "--grow-steps", "120", "--grow-init", init, "--grow-alpha", alpha,
+                     "--grow-critic", critic, "--grow-w", w)
+    stage = record["stages"][0]
+    assert stage["decision"] == "grown" and stage["growth"]["updates"] > 0
+    assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
+    assert set(stage["old_tasks"]["action_diff_by_path"].values()) == {0.0}
+    old, new = _agent_state(smoke), _agent_state(tmp_path / "ext")
+    for name, tensor in _networks(old).items():
+        assert torch.equal(new[name][:2], tensor), name  # the old groups, actor and critic
+    assert torch.equal(new["composition"][:2, :2], old["composition"])
+    assert not new["composition"][:2, 2:].any()  # the old tasks do not use the new group
+
+
 def test_grow_critic_fresh_draws_the_critics_new_groups_anew(smoke, tmp_path):
     """--grow-critic: the critic's new groups are the search's critic or a new draw; the actor
     and the old groups are the same either way."""
