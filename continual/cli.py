@@ -40,7 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     what.add_argument("--new-task", action="append", metavar="TASK",
                       help="a Meta-World task to learn (repeatable: learned in the given order)")
     what.add_argument("--sequence", choices=sorted(SEQUENCES),
-                      help="a named task sequence: cw10 is Continual World's CW10 order")
+                      help="a named task sequence: cw10 is Continual World's CW10 order; "
+                           "cpu5 five tasks that SAC learns within 60k steps on a CPU, for the "
+                           "quick base")
     what.add_argument("--resume", type=Path, metavar="OUT",
                       help="continue an interrupted `paco extend` run folder: the tasks its "
                            "report planned and did not finish, with its options, from its last "

@@ -404,6 +404,7 @@ def resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Pa
                 print(f"note: the reference of {task}, {run}, is gone; no forward transfer "
                       "for it", file=sys.stderr)
     record["references"] = {t: str(r) for t, r in (recorded | reference_runs).items()}
+    record["report"] = str(out / EXTENSION_FILE)  # the folder may have moved since
     print(f"resuming {out}: {len(done)} of {len(planned)} stages done; next: "
           f"{planned[len(done)]}", flush=True)
     np_rng = np.random.default_rng()

@@ -506,6 +506,15 @@ def test_a_sequence_skips_the_tasks_the_checkpoint_has(smoke, capsys):
         new_task_list(cw10, base)
 
 
+def test_cpu5_is_five_new_tasks_for_the_quick_base(capsys):
+    from continual.extend import load_base, new_task_list
+    from continual.options import SEQUENCES
+
+    base = load_base(Path("quick"))
+    assert new_task_list(list(SEQUENCES["cpu5"]), base, sequence="cpu5") == list(SEQUENCES["cpu5"])
+    assert "skipping" not in capsys.readouterr().err
+
+
 def test_bad_inputs_are_one_line_errors(smoke, tmp_path, capsys):
     base = ["extend", "--checkpoint", str(smoke), "--out", str(tmp_path / "o"), "--no-progress"]
     _one_line_error(capsys, [*base, "--new-task", "drawer-clse-v3"],
@@ -679,9 +688,13 @@ def test_resume_continues_an_interrupted_sequence_as_if_never_stopped(smoke, tmp
 
     # the report's options are kept: another one is refused
     assert main(["extend", "--resume", str(cut), "--search-steps", "100"]) == 2
+    moved = tmp_path / "moved"  # as a folder committed on one machine, resumed on another
+    cut.rename(moved)
+    cut = moved
     assert main(["extend", "--resume", str(cut), "--no-progress"]) == 0
+    assert json.loads((cut / "extension.json").read_text())["report"] == str(cut / "extension.json")
     resumed = json.loads((cut / "extension.json").read_text())
-    for key in ("forgetting_matrix", "metrics", "new_tasks", "base_checkpoint"):
+    for key in ("forgetting_matrix", "metrics", "new_tasks", "base_checkpoint", "references"):
         assert resumed[key] == whole[key], key
     for a, b in zip(resumed["stages"], whole["stages"], strict=True):
         assert {k: v for k, v in a.items() if k != "wall_time_s"} == \
