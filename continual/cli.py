@@ -41,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                       help="a Meta-World task to learn (repeatable: learned in the given order)")
     what.add_argument("--sequence", choices=sorted(SEQUENCES),
                       help="a named task sequence: cw10 is Continual World's CW10 order; "
-                           "cpu5 five tasks that SAC learns within 60k steps on a CPU, for the "
+                           "cpu5 five tasks that SAC learns within 100k steps on a CPU, for the "
                            "quick base")
     what.add_argument("--resume", type=Path, metavar="OUT",
                       help="continue an interrupted `paco extend` run folder: the tasks its "

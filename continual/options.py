@@ -16,10 +16,10 @@ GROW_WS = ("one-hot", "learned")
 
 SEQUENCES: dict[str, tuple[str, ...]] = {
     # Five tasks that one-task SAC with the quick preset's settings learns from scratch within
-    # 60k steps on a 2-core CPU, for the quick base (results section 5): drawer-close is held
-    # by its subspace, the others need growth there.
+    # a stage of 100k steps on a 2-core CPU, for the quick base (README, "Named sequences"):
+    # drawer-close is held by its subspace, the others need growth there.
     "cpu5": ("drawer-close-v3", "door-close-v3", "coffee-button-v3", "reach-wall-v3",
-             "handle-press-side-v3"),
+             "window-open-v3"),
     # Continual World CW10, in its order.
     "cw10": (
         "hammer-v3", "push-wall-v3", "faucet-close-v3", "push-back-v3", "stick-pull-v3",
