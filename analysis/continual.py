@@ -190,7 +190,7 @@ def _markdown(frame: pd.DataFrame, columns: dict[str, str]) -> str:
 
 def _plain(value: object) -> object:
     """A pandas cell as a Python value (None for a missing one)."""
-    if value is None or (isinstance(value, float) and np.isnan(value)) or pd.isna(value):
+    if value is None or pd.isna(value):
         return None
     return value.item() if hasattr(value, "item") else value
 
