@@ -23,7 +23,7 @@ from matplotlib.ticker import FuncFormatter
 
 from analysis import style
 from analysis.loader import Extension, Stage
-from continual.report import Curve, forward_transfer, sequence_metrics
+from continual.report import Curve, forward_transfer, learned_row, sequence_metrics
 from paco.envs import short_name
 
 _DECISIONS = {  # how each stage decision is drawn: marker, colour, filled, legend text
@@ -133,12 +133,12 @@ def task_metrics(ext: Extension, references: dict[str, Curve]) -> pd.DataFrame:
     that stage and after the last one, the drop between them (forgetting), and each new
     task's forward transfer: against its reference in ``references`` if there is one, else
     as ``paco extend`` measured it (both on the stage's own evaluation grid)."""
-    matrix = [[None if np.isnan(v) else float(v) for v in row] for row in ext.success]
+    matrix = _success_rows(ext)
     metrics = sequence_metrics(ext.tasks, ext.stage_labels, matrix)
     stages = {s.task: s for s in ext.stages}
     rows = []
     for j, task in enumerate(ext.tasks):
-        learned = ext.stage_labels.index(task) if task in ext.stage_labels else 0
+        learned = learned_row(ext.stage_labels, task)
         row = {"report": ext.name, "method": ext.method, "task": task,
                "learned_in": ext.stage_labels[learned] if learned else "base",
                "success_own_stage": matrix[learned][j], "success_final": matrix[-1][j],
@@ -148,6 +148,11 @@ def task_metrics(ext: Extension, references: dict[str, Curve]) -> pd.DataFrame:
             row.update(_transfer(stages[task], references.get(task), ext.budget))
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _success_rows(ext: Extension) -> list[list[float | None]]:
+    """The forgetting matrix as lists, None where a task was not yet learned."""
+    return [[None if np.isnan(v) else float(v) for v in row] for row in ext.success]
 
 
 def _transfer(stage: Stage, reference: Curve | None, budget: int) -> dict[str, object]:
@@ -205,9 +210,8 @@ def summary(ext: Extension, tasks: pd.DataFrame) -> dict[str, object]:
     forgetting, mean forward transfer over the new tasks that have one, and the last K and
     policy floats."""
     fts = [v for v in tasks["forward_transfer"] if _plain(v) is not None]
-    drops = [v for v in tasks["forgetting"] if _plain(v) is not None]
-    return {"average_success": _plain(tasks["success_final"].mean()),
-            "mean_forgetting": float(np.mean(drops)) if drops else None,
+    seq = sequence_metrics(ext.tasks, ext.stage_labels, _success_rows(ext))
+    return {"average_success": seq["average_success"], "mean_forgetting": seq["mean_forgetting"],
             "mean_forward_transfer": float(np.mean(fts)) if fts else None,
             "k": ext.stages[-1].num_groups_after, "policy_floats": ext.stages[-1].policy_floats}
 

@@ -174,13 +174,18 @@ def _resume(args: argparse.Namespace, given: ExtendOptions) -> int:
 
 
 def _references(runs: list[Path]) -> tuple[dict[str, Curve], dict[str, Path]]:
-    """The --reference runs' curves and folders, by task (a later run of a task wins)."""
+    """The --reference runs' curves and folders, by task; two runs of one task are refused,
+    since a stage's forward transfer is against one reference."""
     from continual.report import reference_curve
 
     curves, folders = {}, {}
     for run in runs:
-        task, curves[task] = reference_curve(run)
-        folders[task] = run
+        task, curve = reference_curve(run)
+        if task in folders:
+            raise PacoError(f"--reference {folders[task]} and --reference {run} both train "
+                            f"{task}; give one per task (paco analyze --continual --runs "
+                            "averages several)")
+        curves[task], folders[task] = curve, run
     return curves, folders
 
 

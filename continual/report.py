@@ -89,6 +89,12 @@ def mean_curve(curves: list[Curve]) -> Curve:
     return [(x, sum(dict(c)[x] for c in curves) / len(curves)) for x in sorted(common)]
 
 
+def learned_row(stages: list[str], task: str) -> int:
+    """The forgetting matrix's row where ``task`` was learned: its own stage's, or 0 (the
+    base) for a base task. ``stages`` labels the rows, row 0 the base."""
+    return stages.index(task) if task in stages else 0
+
+
 def sequence_metrics(tasks: list[str], stages: list[str],
                      success: list[list[float | None]]) -> dict[str, Any]:
     """Continual World's average success and forgetting, from a forgetting matrix.
@@ -100,8 +106,7 @@ def sequence_metrics(tasks: list[str], stages: list[str],
     final = success[-1]
     forgetting = {}
     for j, task in enumerate(tasks):
-        learned = stages.index(task) if task in stages else 0
-        before, after = success[learned][j], final[j]
+        before, after = success[learned_row(stages, task)][j], final[j]
         forgetting[task] = None if before is None or after is None else before - after
     measured = [v for v in final if v is not None]
     drops = [v for v in forgetting.values() if v is not None]

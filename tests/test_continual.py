@@ -427,6 +427,20 @@ def test_a_reference_off_the_stages_grid_is_refused_before_training(smoke, tmp_p
     assert not (tmp_path / "out").exists()
 
 
+def test_two_references_of_one_task_are_refused(smoke, tmp_path, capsys):
+    runs = []
+    for name in ("ref-a", "ref-b"):
+        ref = tmp_path / name
+        ref.mkdir()
+        (ref / "config.json").write_text(json.dumps({"tasks": ["reach-wall-v3"]}))
+        (ref / "metrics.csv").write_text("env_steps,success_reach-wall-v3\n60,0.5\n")
+        runs += ["--reference", str(ref)]
+    _one_line_error(capsys, ["extend", "--checkpoint", str(smoke), "--new-task", "reach-wall-v3",
+                             *runs, "--out", str(tmp_path / "out")],
+                    "both train reach-wall-v3", "one per task")
+    assert not (tmp_path / "out").exists()
+
+
 def test_sequence_writes_forgetting_matrix_and_forward_transfer(smoke, tmp_path):
     ref = tmp_path / "scratch"
     ref.mkdir()
