@@ -2,13 +2,17 @@
 entropy, Q and w, every ``--every`` env steps.
 
 It runs `continual.search`'s gradient phase by hand (the same view, learner and scorer), from
-one old task's w, with two knobs the search does not have: the temperature to start from
-(``init_alpha``, as the search does, or the old task's own) and a number of updates during
-which w is held at its start, so that only the new task's critic learns.
+one old task's w, with three knobs the search does not have: the temperature to start from
+(``init_alpha``, as the search does, or the old task's own), the critic to start from (a new
+one, as the search does, or a trainable copy of the base's shared critic, composed at w as
+the old task's is), and a number of updates during which w is held at its start, so that
+only the critic learns.
 
     python results/growth/search_trace.py --task reach-wall-v3 --start-w 0 --alpha reset
     python results/growth/search_trace.py --task reach-wall-v3 --start-w 0 --alpha task \
         --hold-w 3000 --steps 8000
+    python results/growth/search_trace.py --task reach-wall-v3 --start-w 0 --alpha task \
+        --critic task
 """
 
 from __future__ import annotations
@@ -35,11 +39,15 @@ def main() -> None:
     p.add_argument("--start-w", type=int, default=0, help="the old task whose w to start from")
     p.add_argument("--alpha", choices=("reset", "task"), default="reset",
                    help="start at init_alpha (as the search does) or at that task's own α")
+    p.add_argument("--critic", choices=("new", "task"), default="new",
+                   help="a new critic (as the search) or a trainable copy of the base's")
     p.add_argument("--hold-w", type=int, default=0, help="updates with w held at its start")
     p.add_argument("--steps", type=int, default=5000)
     p.add_argument("--every", type=int, default=1000)
     p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0, help="torch's seed (the new critic's draws)")
     a = p.parse_args()
+    torch.manual_seed(a.seed)
 
     base = load_base(a.checkpoint)
     agent, config = base.agent, base.config
@@ -47,13 +55,15 @@ def main() -> None:
     log_alpha = (math.log(agent.cfg.init_alpha) if a.alpha == "reset"
                  else float(agent.log_alpha.detach()[a.start_w]))
     actor = copy.deepcopy(agent.actor).requires_grad_(False)
-    view = task_view(agent.cfg, actor, NewTaskCritic(agent.cfg), w0, log_alpha)
+    critic = (NewTaskCritic(agent.cfg) if a.critic == "new"
+              else copy.deepcopy(agent.critic).requires_grad_(True))
+    view = task_view(agent.cfg, actor, critic, w0, log_alpha)
     batch = max(1, config.agent.batch_size // len(base.tasks))
     learner = TaskLearner(a.task, config.env, config.seed, a.steps, batch,
                           config.exploration_steps, 7)
     scorer = Scorer(a.task, config.env, config.seed, a.episodes, 12345)
     print(f"{a.task} from the w of {base.tasks[a.start_w]}, α {math.exp(log_alpha):.3f}, "
-          f"w held for {a.hold_w} updates, batch {batch}")
+          f"{a.critic} critic, w held for {a.hold_w} updates, batch {batch}")
 
     seen: dict[str, list[float]] = {}
 
