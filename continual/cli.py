@@ -83,7 +83,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"(where the search left it) (default: {_DEFAULTS.grow_alpha})")
     p.add_argument("--grow-critic", choices=GROW_CRITICS, default=_DEFAULTS.grow_critic,
                    help="how the critic's new groups start: search (the new task's critic as "
-                        "the search trained it) or fresh (drawn anew, as from scratch) "
+                        "the search trained it), fresh (drawn anew, as from scratch) or shared "
+                        "(the base's critic composed at the best subspace point) "
                         f"(default: {_DEFAULTS.grow_critic})")
     p.add_argument("--grow-w", choices=GROW_WS, default=_DEFAULTS.grow_w,
                    help="w_new after growth: one-hot (stays on the new groups, which alone learn, "

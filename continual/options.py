@@ -11,7 +11,7 @@ METHODS = ("paco", "finetune")
 SEARCHES = ("gradient", "cmaes")
 GROW_INITS = ("fresh", "best")
 GROW_ALPHAS = ("reset", "search")
-GROW_CRITICS = ("fresh", "search")
+GROW_CRITICS = ("fresh", "search", "shared")
 GROW_WS = ("one-hot", "learned")
 
 SEQUENCES: dict[str, tuple[str, ...]] = {
@@ -56,8 +56,10 @@ class ExtendOptions:
     ``search`` (where the gradient search left it)."""
     grow_critic: str = "fresh"
     """How the critic's new groups start: ``search`` (the new task's own critic as the gradient
-    search trained it, on the subspace point's behaviour and temperature) or ``fresh`` (drawn
-    anew, as from scratch; the replay buffer is kept either way)."""
+    search trained it, on the subspace point's behaviour and temperature), ``fresh`` (drawn
+    anew, as from scratch) or ``shared`` (the base's shared critic composed at the best
+    subspace point, as the actor's are with ``grow_init="best"``). The replay buffer is kept
+    either way."""
     grow_w: str = "one-hot"
     """w_new after growth: ``one-hot`` (it stays on the new groups, so they alone learn, as a
     network from scratch) or ``learned`` (it keeps learning, and can mix the frozen old groups

@@ -100,8 +100,9 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
 
     The actor's new groups start as ``opts.grow_init`` says: freshly drawn, or Φ composed at
     the best subspace point (to float rounding). The critic's are the new task's own critic
-    (`NewTaskCritic`): as the gradient search trained it, or freshly drawn, as
-    ``opts.grow_critic`` says (a fresh one also where no gradient search ran). The temperature
+    (`NewTaskCritic`), as the gradient search trained it or freshly drawn (a fresh one also
+    where no gradient search ran), or the shared critic at the best point, as
+    ``opts.grow_critic`` says. The temperature
     restarts or continues as ``opts.grow_alpha`` says."""
     k, groups = agent.cfg.num_groups, opts.grow_groups
     if opts.grow_init == "best":
@@ -109,9 +110,12 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
     else:  # a one-group actor drawn as the agent's was, used with the code [1]
         fresh = build_actor(replace(agent.cfg, num_groups=1), 1, OBS_DIM, ACTION_DIM)
         actor = grow(agent.actor, torch.ones(1), groups, source=fresh)
-    searched = found.critic if opts.grow_critic == "search" else None
-    own = (searched or NewTaskCritic(agent.cfg)).critic  # one group, used with code [1]
-    critic = grow(agent.critic, torch.ones(1), groups, source=own)
+    if opts.grow_critic == "shared":
+        critic = grow(agent.critic, found.w, groups)
+    else:
+        searched = found.critic if opts.grow_critic == "search" else None
+        own = (searched or NewTaskCritic(agent.cfg)).critic  # one group, used with code [1]
+        critic = grow(agent.critic, torch.ones(1), groups, source=own)
     w = torch.zeros(k + groups)
     w[k] = 1.0
     log_alpha = found.log_alpha if opts.grow_alpha == "search" else math.log(agent.cfg.init_alpha)

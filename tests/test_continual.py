@@ -238,6 +238,7 @@ def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_
     ("fresh", "reset", "search", "one-hot"),  # fresh-fixed-w
     ("best", "search", "search", "learned"),  # best
     ("best", "reset", "search", "learned"),   # best-reset
+    ("best", "search", "shared", "one-hot"),  # best-shared
 ])
 def test_every_growth_recipe_keeps_the_old_tasks_bit_identical(smoke, tmp_path, init, alpha,
                                                                critic, w):
@@ -256,6 +257,27 @@ def test_every_growth_recipe_keeps_the_old_tasks_bit_identical(smoke, tmp_path, 
         assert torch.equal(new[name][:2], tensor), name  # the old groups, actor and critic
     assert torch.equal(new["composition"][:2, :2], old["composition"])
     assert not new["composition"][:2, 2:].any()  # the old tasks do not use the new group
+
+
+def test_grow_critic_shared_starts_the_critics_new_groups_at_the_best_point(smoke, tmp_path):
+    """--grow-critic shared: each critic layer's new group is the base's critic composed at
+    the search's best w, so the new task's Q starts as the shared critic's at that point."""
+    record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "60",
+                     "--search-patience", "60", "--eval-every", "60", "--threshold", "1",
+                     "--grow-steps", "0", "--grow-init", "best", "--grow-critic", "shared")
+    stage = record["stages"][0]
+    assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
+    state, base = _agent_state(tmp_path / "ext"), paco.load(smoke).agent
+    w_best = torch.tensor(stage["search"]["best"]["w"])
+    layers = [n for n in state if n.startswith("critic.") and n.endswith(".weight")
+              and state[n].dim() == 3]
+    assert len(layers) == len(comp_layers(base.critic))
+    for name, layer in zip(layers, comp_layers(base.critic), strict=True):
+        with torch.no_grad():
+            weight, bias = layer.compose(w_best[None])
+        assert torch.equal(state[name][:2], layer.weight)  # the old groups, untouched
+        assert torch.equal(state[name][2], weight[0]), name
+        assert torch.equal(state[name.removesuffix("weight") + "bias"][2], bias[0]), name
 
 
 def test_grow_critic_fresh_draws_the_critics_new_groups_anew(smoke, tmp_path):

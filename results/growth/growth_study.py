@@ -49,6 +49,10 @@ RECIPES: dict[str, list[str]] = {
     # the best point's start, but a fresh α and the early stop
     "best-reset": ["--grow-init", "best", "--grow-alpha", "reset", "--grow-critic", "search",
                    "--grow-w", "learned", "--search-patience", "5000"],
+    # actor and critic both start at the best point: the actor's new groups at Φ w*, the
+    # critic's at the shared critic composed at w* (results section 5, the search traces)
+    "best-shared": ["--grow-init", "best", "--grow-alpha", "search", "--grow-critic", "shared",
+                    "--grow-w", "one-hot", "--search-patience", "5000"],
     # everything new starts as from scratch: actor and critic groups, α, and w_new one-hot;
     # only the replay buffer (the search's transitions) is kept
     "scratch": ["--grow-init", "fresh", "--grow-alpha", "reset", "--grow-critic", "fresh",
