@@ -137,6 +137,11 @@ def select_tasks(ck: Checkpoint, names: str | None) -> list[str]:
 def write(ck: Checkpoint, out: Path, tasks: list[str], fmt: str, size: int, seed: int) -> list[Path]:
     """``video_<checkpoint>_<task>.<fmt>`` in ``out`` for each task; says on stderr which succeeded."""
     os.environ.setdefault("MUJOCO_GL", backend())
+    if os.environ["MUJOCO_GL"] in _INSTALL:
+        # Imported here, not on the first render: importing it keeps the importing frames
+        # alive, and from inside a render they would hold the env's viewer until exit, whose
+        # GL context then fails to free itself after mujoco's module is gone (tracebacks).
+        importlib.import_module(f"mujoco.{os.environ['MUJOCO_GL']}")
     print(f"note: rendering {len(tasks)} episode(s) of {ck.policy.config.env.episode_length} "
           f"steps with MUJOCO_GL={os.environ['MUJOCO_GL']} (slow without a GPU; "
           "--video-tasks renders fewer)", file=sys.stderr)

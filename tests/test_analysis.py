@@ -136,6 +136,20 @@ def test_all_writes_every_view_as_valid_files(three_task_run, capsys):
         check_file(path)
 
 
+def test_video_exits_without_a_traceback(three_task_run, tmp_path):
+    """The offscreen renderer is freed before the interpreter exits, so a user's terminal
+    shows no "Exception ignored" tracebacks from the GL context's finaliser."""
+    if video.problem():
+        pytest.skip(video.problem())
+    cmd = [sys.executable, "-c", "import sys; from paco.cli import main; sys.exit(main())",
+           "analyze", "--video", str(three_task_run), "--video-tasks", "reach",
+           "--video-size", "64", "--video-format", "gif", "--out", str(tmp_path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "Traceback" not in done.stderr and "Exception ignored" not in done.stderr, done.stderr
+    assert (tmp_path / "video_step_000000000150_reach.gif").exists()
+
+
 def test_default_checkpoint_is_the_newest_run(three_task_run, tmp_path, monkeypatch, capsys):
     # only the checkpoints, as when a run is copied without its config.json
     shutil.copytree(three_task_run / "checkpoints", tmp_path / "checkpoints" / "r1" / "checkpoints")
