@@ -12,6 +12,7 @@ from continual.options import (
     GROW_INITS,
     GROW_WS,
     METHODS,
+    SEARCH_STARTS,
     SEARCHES,
     SEQUENCES,
     ExtendOptions,
@@ -59,6 +60,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--search", choices=SEARCHES, default=_DEFAULTS.search,
                    help="subspace search: SAC on w_new only, or CMA-ES over w_new "
                         f"(default: {_DEFAULTS.search})")
+    p.add_argument("--search-start", choices=SEARCH_STARTS, default=_DEFAULTS.search_start,
+                   help="the gradient search's critic and temperature: fresh (a new critic and "
+                        "init_alpha, as from scratch) or candidate (a trainable copy of the "
+                        "base's critic, composed at w_new, and the best candidate's temperature) "
+                        f"(default: {_DEFAULTS.search_start})")
     p.add_argument("--search-steps", type=count, default=_DEFAULTS.search_steps,
                    help=f"env steps per task for the search (default: {_DEFAULTS.search_steps})")
     p.add_argument("--threshold", type=float, default=_DEFAULTS.threshold,
@@ -91,8 +97,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "as from scratch) or learned (keeps learning and may mix in the frozen "
                         f"old groups) (default: {_DEFAULTS.grow_w})")
     p.add_argument("--search-patience", type=count, default=_DEFAULTS.search_patience,
-                   help="a gradient search still at success 0 after this many env steps gives "
-                        "up and leaves its unused steps to growth; 0 never gives up "
+                   help="a gradient search whose best success (the candidates' included) has "
+                        "not risen for this many env steps gives up and leaves its unused steps "
+                        "to growth; 0 never gives up "
                         f"(default: {_DEFAULTS.search_patience})")
     p.add_argument("--eval-every", type=count, default=_DEFAULTS.eval_every,
                    help=f"env steps between SAC evaluations (default: {_DEFAULTS.eval_every})")
@@ -114,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
     from paco.config import MAX_GROUPS
 
     opts = validate(ExtendOptions(
-        method=args.method, search=args.search, search_steps=args.search_steps, threshold=args.threshold,
+        method=args.method, search=args.search, search_start=args.search_start,
+        search_steps=args.search_steps, threshold=args.threshold,
         grow_groups=args.grow_groups, grow_steps=args.grow_steps, grow_init=args.grow_init,
         grow_alpha=args.grow_alpha, grow_critic=args.grow_critic,
         grow_w=args.grow_w,

@@ -9,6 +9,7 @@ from paco.errors import PacoError
 
 METHODS = ("paco", "finetune")
 SEARCHES = ("gradient", "cmaes")
+SEARCH_STARTS = ("fresh", "candidate")
 GROW_INITS = ("fresh", "best")
 GROW_ALPHAS = ("reset", "search")
 GROW_CRITICS = ("fresh", "search", "shared")
@@ -39,6 +40,13 @@ class ExtendOptions:
     ``finetune`` (the baseline: train all of Φ and w_new on the new task, nothing kept)."""
     search: str = "gradient"
     """``gradient`` (SAC training w_new only) or ``cmaes`` (evolution strategy over w_new)."""
+    search_start: str = "fresh"
+    """What the gradient search's critic and temperature start from: ``fresh`` (a new
+    one-group critic and ``init_alpha``, as from scratch) or ``candidate`` (a trainable copy
+    of the base's shared critic, composed at w_new as it moves, and the best candidate's own
+    temperature: the old task's, or for the mean of the old w the geometric mean of theirs),
+    so that the search starts with the values of the point it starts from. The base is not
+    changed either way."""
     search_steps: int = 20_000
     """Env steps the search may spend on the new task (SAC steps, or CMA-ES rollouts)."""
     threshold: float = 0.8
@@ -65,8 +73,8 @@ class ExtendOptions:
     network from scratch) or ``learned`` (it keeps learning, and can mix the frozen old groups
     into the new task's actor and critic)."""
     search_patience: int = 5_000
-    """A gradient search whose success is still 0 after this many env steps (candidates
-    included) gives up, and growth gets its unused steps; 0 never gives up early."""
+    """A gradient search whose best success (the candidates' included) has not risen for this
+    many env steps gives up, and growth gets its unused steps; 0 never gives up early."""
     eval_every: int = 5_000
     """Env steps between SAC evaluations of the new task."""
     eval_episodes: int | None = None
@@ -87,6 +95,8 @@ def validate(o: ExtendOptions) -> ExtendOptions:
     checks = [
         (o.method in METHODS, f"--method must be one of {', '.join(METHODS)}"),
         (o.search in SEARCHES, f"--search must be one of {', '.join(SEARCHES)}"),
+        (o.search_start in SEARCH_STARTS,
+         f"--search-start must be one of {', '.join(SEARCH_STARTS)}"),
         (0.0 <= o.threshold <= 1.0, f"--threshold must be in [0, 1], got {o.threshold:g}"),
         (o.search_steps >= 0, "--search-steps must be >= 0"),
         (0 <= o.grow_groups <= MAX_GROUPS, f"--grow-groups must be in [0, {MAX_GROUPS}]"),

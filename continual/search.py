@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from tqdm import tqdm
 
 from continual.options import ExtendOptions
@@ -34,8 +34,9 @@ class SearchResult:
 
     actor: Actor
     """The frozen actor the search ran with (bit-identical to the checkpoint's)."""
-    critic: NewTaskCritic | None
-    """The new task's own critic as the gradient search trained it; None when no SAC ran."""
+    critic: nn.Module | None
+    """The new task's critic as the gradient search trained it (a `NewTaskCritic`, or the
+    copy of the shared critic with ``--search-start candidate``); None when no SAC ran."""
     w: Tensor
     score: Score
     log_alpha: float
@@ -48,18 +49,29 @@ class SearchResult:
     diverged_at: int | None = None
     gave_up_at: int | None = None
     """The step at which a gradient search stopped for ``search_patience``; None if it did not."""
+    rose_at: int = 0
+    """The step at which the best success last rose (0: the candidates')."""
     stats: dict[str, Any] = field(default_factory=dict)
 
-    def improve(self, w: Tensor, score: Score) -> None:
+    def improve(self, w: Tensor, score: Score, step: int) -> None:
+        """Keep (w, score) if it beats the best so far."""
+        if score.success > self.score.success:
+            self.rose_at = step
         if score > self.score:
             self.w, self.score = w, score
 
+    def stalled(self, step: int, patience: int) -> bool:
+        """Whether the best success has not risen for ``patience`` env steps (0: never)."""
+        return 0 < patience <= step - self.rose_at
 
-def candidates(agent: MultiTaskSAC, tasks: list[str]) -> tuple[list[str], Tensor]:
-    """Names and points (T+1, K) of the subspace's own candidates."""
-    w = agent.composition.detach()
+
+def candidates(agent: MultiTaskSAC, tasks: list[str]) -> tuple[list[str], Tensor, Tensor]:
+    """Names, points (T+1, K) and log temperatures (T+1,) of the subspace's own candidates:
+    each old task's w and log α, then their means."""
+    w, log_alpha = agent.composition.detach(), agent.log_alpha.detach()
     names = [f"w of {t}" for t in tasks] + ["mean of the old w"]
-    return names, torch.cat([w, w.mean(0, keepdim=True)])
+    return (names, torch.cat([w, w.mean(0, keepdim=True)]),
+            torch.cat([log_alpha, log_alpha.mean(0, keepdim=True)]))
 
 
 def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: Scorer,
@@ -67,12 +79,13 @@ def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: S
     """Score the candidates, then search from the best of them unless it already reaches
     the threshold (or ``search_steps`` is 0); each point of its curve goes to ``on_point``."""
     actor = copy.deepcopy(agent.actor).requires_grad_(False)  # Φ stays as it is
-    names, ws = candidates(agent, tasks)
+    names, ws, log_alphas = candidates(agent, tasks)
     scores = scorer(actor, ws)
     best = best_index(scores)
     result = SearchResult(
         actor=actor, critic=None, w=ws[best], score=scores[best],
-        log_alpha=math.log(agent.cfg.init_alpha),  # a new task's temperature starts afresh
+        log_alpha=(math.log(agent.cfg.init_alpha) if opts.search_start == "fresh"
+                   else float(log_alphas[best])),
         candidates=[{"name": n, "chosen": i == best, **s.as_dict(), "w": w.tolist()}
                     for i, (n, s, w) in enumerate(zip(names, scores, ws, strict=True))],
         curve=[curve_point(0, scores[best], ws[best])],
@@ -97,8 +110,10 @@ def search(agent: MultiTaskSAC, tasks: list[str], opts: ExtendOptions, scorer: S
 
 def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, scorer: Scorer,
               learner: TaskLearner, bar: tqdm, on_point: PointHook) -> None:
-    """SAC on the new task: the actor trains w_new only, with a critic of the task's own."""
-    critic = NewTaskCritic(agent.cfg)
+    """SAC on the new task: the actor trains w_new only, with a critic of the task's own
+    (new, or a copy of the shared one: ``opts.search_start``)."""
+    critic = (NewTaskCritic(agent.cfg) if opts.search_start == "fresh"
+              else copy.deepcopy(agent.critic).requires_grad_(True))
     view = task_view(agent.cfg, result.actor, critic, result.w, result.log_alpha)
 
     def evaluate(step: int) -> bool:
@@ -109,12 +124,13 @@ def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, sc
         score = scorer(result.actor, w[None])[0]
         result.curve.append(curve_point(step, score, w))
         on_point("search", result.curve[-1])
-        result.improve(w, score)
+        result.improve(w, score, step)
         evaluation(bar, f"search step {step}: success {score.success:.2f}, "
                         f"best {result.score.success:.2f}")
-        if 0 < opts.search_patience <= step and result.score.success == 0:
+        if result.stalled(step, opts.search_patience):
             result.gave_up_at = step
-            phase(bar, f"search gave up at step {step}: success 0 everywhere so far "
+            phase(bar, f"search gave up at step {step}: its best success, "
+                       f"{result.score.success:.2f}, has not risen since step {result.rose_at} "
                        f"(--search-patience {opts.search_patience})")
             return True
         return reaches(score.success, opts.threshold)
@@ -161,7 +177,7 @@ def _cmaes(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, score
         best = best_index(scores)
         result.curve.append(curve_point(result.steps, scores[best], ws[best]))
         on_point("search", result.curve[-1])
-        result.improve(ws[best], scores[best])
+        result.improve(ws[best], scores[best], result.steps)
         bar.update(scorer.env_steps - before)
         evaluation(bar, f"cmaes generation {result.stats['generations']} ({result.steps} steps): "
                         f"success {scores[best].success:.2f}, best {result.score.success:.2f}")

@@ -100,8 +100,9 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
 
     The actor's new groups start as ``opts.grow_init`` says: freshly drawn, or Φ composed at
     the best subspace point (to float rounding). The critic's are the new task's own critic
-    (`NewTaskCritic`), as the gradient search trained it or freshly drawn (a fresh one also
-    where no gradient search ran), or the shared critic at the best point, as
+    as the gradient search trained it (composed at the best point if it was a copy of the
+    shared critic) or freshly drawn (a fresh one also where no gradient search ran), or the
+    shared critic at the best point, as
     ``opts.grow_critic`` says. The temperature
     restarts or continues as ``opts.grow_alpha`` says."""
     k, groups = agent.cfg.num_groups, opts.grow_groups
@@ -110,12 +111,14 @@ def _grow_and_train(agent: MultiTaskSAC, found: SearchResult, opts: ExtendOption
     else:  # a one-group actor drawn as the agent's was, used with the code [1]
         fresh = build_actor(replace(agent.cfg, num_groups=1), 1, OBS_DIM, ACTION_DIM)
         actor = grow(agent.actor, torch.ones(1), groups, source=fresh)
+    searched = found.critic if opts.grow_critic == "search" else None
     if opts.grow_critic == "shared":
         critic = grow(agent.critic, found.w, groups)
-    else:
-        searched = found.critic if opts.grow_critic == "search" else None
+    elif isinstance(searched, NewTaskCritic) or searched is None:
         own = (searched or NewTaskCritic(agent.cfg)).critic  # one group, used with code [1]
         critic = grow(agent.critic, torch.ones(1), groups, source=own)
+    else:  # the search trained a copy of the shared critic: its composition at the best w
+        critic = grow(agent.critic, found.w, groups, source=searched)
     w = torch.zeros(k + groups)
     w[k] = 1.0
     log_alpha = found.log_alpha if opts.grow_alpha == "search" else math.log(agent.cfg.init_alpha)

@@ -204,6 +204,41 @@ def test_a_failing_search_gives_up_and_growth_gets_its_steps(smoke, tmp_path):
         assert torch.equal(new[name][:2], tensor), name
 
 
+def test_search_patience_counts_from_the_last_rise_of_the_best_success():
+    """--search-patience: the search gives up once its best success (the candidates' at step
+    0) has not risen for that many steps; a higher return alone is no rise; 0 never stops."""
+    from continual.search import SearchResult
+
+    result = SearchResult(actor=None, critic=None, w=torch.zeros(2), score=Score(0.3, 10.0),
+                          log_alpha=0.0, candidates=[], curve=[])
+    for step, success, ret, stalled in [(5, 0.3, 50.0, False), (10, 0.1, 90.0, True),
+                                        (15, 0.5, 0.0, False), (20, 0.4, 99.0, False),
+                                        (25, 0.5, 99.0, True)]:
+        result.improve(torch.full((2,), float(step)), Score(success, ret), step)
+        assert result.stalled(step, patience=10) is stalled, step
+        assert not result.stalled(step, patience=0)
+    assert result.rose_at == 15 and result.score == Score(0.5, 99.0)
+    assert result.w.tolist() == [25.0, 25.0]  # the tie on success is broken by the return
+
+
+def test_search_start_candidate_begins_at_the_candidates_temperature(smoke, tmp_path):
+    """--search-start candidate: with no update, the new task keeps the best candidate's log α
+    (its task's, or the mean of the old ones for the mean w); fresh starts at log 1 = 0."""
+    base = paco.load(smoke).agent
+    for start in ("candidate", "fresh"):
+        record = _extend(smoke, tmp_path / start, "--new-task", "assembly-v3", "--search-steps",
+                         "40", "--eval-every", "40", "--search-patience", "0", "--threshold",
+                         "1", "--grow-steps", "0", "--grow-alpha", "search", "--search-start",
+                         start)
+        stage = record["stages"][0]
+        assert stage["search"]["updates"] == 0
+        chosen = next(i for i, c in enumerate(stage["search"]["candidates"]) if c["chosen"])
+        log_alphas = torch.cat([base.log_alpha, base.log_alpha.mean(0, keepdim=True)])
+        log_alpha = float(_agent_state(tmp_path / start)["log_alpha"][2])
+        assert log_alpha == (float(log_alphas[chosen]) if start == "candidate" else 0.0)
+    assert float(base.log_alpha.abs().min()) > 0  # the two starts differ
+
+
 @pytest.mark.parametrize(("init", "alpha"), [("fresh", "reset"), ("best", "search")])
 def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_path, init,
                                                                      alpha):
@@ -232,22 +267,23 @@ def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_
             assert weight.abs().max() <= 1 / weight.shape[0] ** 0.5
 
 
-@pytest.mark.parametrize(("init", "alpha", "critic", "w"), [
-    ("fresh", "reset", "fresh", "one-hot"),   # scratch, the default
-    ("fresh", "reset", "search", "learned"),  # fresh
-    ("fresh", "reset", "search", "one-hot"),  # fresh-fixed-w
-    ("best", "search", "search", "learned"),  # best
-    ("best", "reset", "search", "learned"),   # best-reset
-    ("best", "search", "shared", "one-hot"),  # best-shared
+@pytest.mark.parametrize(("init", "alpha", "critic", "w", "search_start"), [
+    ("fresh", "reset", "fresh", "one-hot", "fresh"),   # scratch, the default
+    ("fresh", "reset", "search", "learned", "fresh"),  # fresh
+    ("fresh", "reset", "search", "one-hot", "fresh"),  # fresh-fixed-w
+    ("best", "search", "search", "learned", "fresh"),  # best
+    ("best", "reset", "search", "learned", "fresh"),   # best-reset
+    ("best", "search", "shared", "one-hot", "fresh"),  # best-shared
+    ("best", "search", "search", "one-hot", "candidate"),  # keep
 ])
 def test_every_growth_recipe_keeps_the_old_tasks_bit_identical(smoke, tmp_path, init, alpha,
-                                                               critic, w):
+                                                               critic, w, search_start):
     """The growth study's recipes, each with search and growth updates: the old tasks'
     groups, W rows and actions are unchanged."""
     record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "60",
                      "--search-patience", "0", "--eval-every", "60", "--threshold", "1",
                      "--grow-steps", "120", "--grow-init", init, "--grow-alpha", alpha,
-                     "--grow-critic", critic, "--grow-w", w)
+                     "--grow-critic", critic, "--grow-w", w, "--search-start", search_start)
     stage = record["stages"][0]
     assert stage["decision"] == "grown" and stage["growth"]["updates"] > 0
     assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
@@ -278,6 +314,41 @@ def test_grow_critic_shared_starts_the_critics_new_groups_at_the_best_point(smok
         assert torch.equal(state[name][:2], layer.weight)  # the old groups, untouched
         assert torch.equal(state[name][2], weight[0]), name
         assert torch.equal(state[name.removesuffix("weight") + "bias"][2], bias[0]), name
+
+
+def test_search_start_candidate_trains_a_copy_of_the_shared_critic(smoke, tmp_path):
+    """--search-start candidate: the search's critic starts as the base's, composed at w_new;
+    with --grow-critic search, each critic layer's new group is that copy after the search's
+    few Adam steps, composed at the best w (within lr per step of the base's composition),
+    where a fresh search critic gives a new draw; the base's groups are untouched."""
+    cfg = json.loads((smoke / "config.json").read_text())["config"]["agent"]
+    base = paco.load(smoke).agent
+    gaps = {}
+    for search_start in ("candidate", "fresh"):
+        out = tmp_path / search_start
+        record = _extend(smoke, out, "--new-task", "assembly-v3", "--search-steps", "60",
+                         "--search-patience", "0", "--eval-every", "60", "--threshold", "1",
+                         "--grow-steps", "0", "--grow-init", "best", "--grow-critic", "search",
+                         "--search-start", search_start)
+        assert record["options"]["search_start"] == search_start
+        stage = record["stages"][0]
+        updates = stage["search"]["updates"]
+        assert updates > 0 and stage["old_tasks"]["max_abs_action_diff"] == 0.0
+        state, w_best = _agent_state(out), torch.tensor(stage["search"]["best"]["w"])
+        layers = [n for n in state if n.startswith("critic.") and n.endswith(".weight")
+                  and state[n].dim() == 3]
+        gap = 0.0
+        for name, layer in zip(layers, comp_layers(base.critic), strict=True):
+            with torch.no_grad():
+                weight, _ = layer.compose(w_best[None])
+            assert torch.equal(state[name][:2], layer.weight)  # the old groups, untouched
+            gap = max(gap, float((state[name][2] - weight[0]).abs().max()))
+        gaps[search_start] = (gap, updates, float(w_best.abs().sum()))
+    gap, updates, w_norm = gaps["candidate"]
+    # an Adam step moves a weight by at most lr (1 - β1) / √(1 - β2) (default betas): ~3.2 lr
+    adam_bound = cfg["critic_lr"] * 0.1 / 0.001 ** 0.5
+    assert 0 < gap <= updates * adam_bound * w_norm  # trained from the composition
+    assert gaps["fresh"][0] > 10 * gap  # a new draw is far from it
 
 
 def test_grow_critic_fresh_draws_the_critics_new_groups_anew(smoke, tmp_path):

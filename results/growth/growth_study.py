@@ -53,6 +53,11 @@ RECIPES: dict[str, list[str]] = {
     # critic's at the shared critic composed at w* (results section 5, the search traces)
     "best-shared": ["--grow-init", "best", "--grow-alpha", "search", "--grow-critic", "shared",
                     "--grow-w", "one-hot", "--search-patience", "5000"],
+    # search and growth both start where the best candidate is: the search with a copy of the
+    # shared critic and the candidate's temperature, growth at Φ w* with the critic the search
+    # trained; a search whose best success has not risen for 5k steps gives up
+    "keep": ["--search-start", "candidate", "--grow-init", "best", "--grow-alpha", "search",
+             "--grow-critic", "search", "--grow-w", "one-hot", "--search-patience", "5000"],
     # everything new starts as from scratch: actor and critic groups, α, and w_new one-hot;
     # only the replay buffer (the search's transitions) is kept
     "scratch": ["--grow-init", "fresh", "--grow-alpha", "reset", "--grow-critic", "fresh",
