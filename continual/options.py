@@ -55,24 +55,24 @@ class ExtendOptions:
     """New parameter groups per layer when the search fails; 0 never grows."""
     grow_steps: int = 100_000
     """SAC env steps for the new groups after growth, plus any the search left unused."""
-    grow_init: str = "fresh"
+    grow_init: str = "best"
     """How the actor's new groups start: ``fresh`` (drawn as a new network's layers, so the
     new task starts as from scratch) or ``best`` (Φ composed at the best subspace point, so it
     starts acting as that point)."""
-    grow_alpha: str = "reset"
+    grow_alpha: str = "search"
     """The new task's temperature after growth: ``reset`` (``init_alpha``, as from scratch) or
     ``search`` (where the gradient search left it)."""
-    grow_critic: str = "fresh"
+    grow_critic: str = "shared"
     """How the critic's new groups start: ``search`` (the new task's own critic as the gradient
     search trained it, on the subspace point's behaviour and temperature), ``fresh`` (drawn
     anew, as from scratch) or ``shared`` (the base's shared critic composed at the best
     subspace point, as the actor's are with ``grow_init="best"``). The replay buffer is kept
     either way."""
     grow_w: str = "one-hot"
-    """w_new after growth: ``one-hot`` (it stays on the new groups, so they alone learn, as a
-    network from scratch) or ``learned`` (it keeps learning, and can mix the frozen old groups
-    into the new task's actor and critic)."""
-    search_patience: int = 5_000
+    """w_new after growth: ``one-hot`` (it stays on the new groups, so they alone learn) or
+    ``learned`` (it keeps learning, and can mix the frozen old groups into the new task's
+    actor and critic)."""
+    search_patience: int = 10_000
     """A gradient search whose best success (the candidates' included) has not risen for this
     many env steps gives up, and growth gets its unused steps; 0 never gives up early."""
     eval_every: int = 5_000

@@ -233,10 +233,10 @@ def test_search_start_candidate_begins_at_the_candidates_temperature(smoke, tmp_
         stage = record["stages"][0]
         assert stage["search"]["updates"] == 0
         chosen = next(i for i, c in enumerate(stage["search"]["candidates"]) if c["chosen"])
-        log_alphas = torch.cat([base.log_alpha, base.log_alpha.mean(0, keepdim=True)])
+        log_alphas = torch.cat([base.log_alpha, base.log_alpha.mean(0, keepdim=True)]).detach()
         log_alpha = float(_agent_state(tmp_path / start)["log_alpha"][2])
         assert log_alpha == (float(log_alphas[chosen]) if start == "candidate" else 0.0)
-    assert float(base.log_alpha.abs().min()) > 0  # the two starts differ
+    assert float(log_alphas.abs().min()) > 0  # the two starts differ
 
 
 @pytest.mark.parametrize(("init", "alpha"), [("fresh", "reset"), ("best", "search")])
@@ -268,12 +268,12 @@ def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_
 
 
 @pytest.mark.parametrize(("init", "alpha", "critic", "w", "search_start"), [
-    ("fresh", "reset", "fresh", "one-hot", "fresh"),   # scratch, the default
+    ("fresh", "reset", "fresh", "one-hot", "fresh"),   # scratch
     ("fresh", "reset", "search", "learned", "fresh"),  # fresh
     ("fresh", "reset", "search", "one-hot", "fresh"),  # fresh-fixed-w
     ("best", "search", "search", "learned", "fresh"),  # best
     ("best", "reset", "search", "learned", "fresh"),   # best-reset
-    ("best", "search", "shared", "one-hot", "fresh"),  # best-shared
+    ("best", "search", "shared", "one-hot", "fresh"),  # best-shared(-p10k), the default
     ("best", "search", "search", "one-hot", "candidate"),  # keep
 ])
 def test_every_growth_recipe_keeps_the_old_tasks_bit_identical(smoke, tmp_path, init, alpha,

@@ -36,32 +36,34 @@ from pathlib import Path
 
 from continual.report import Curve, forward_transfer, mean_curve, reference_curve, steps_to
 
+
+def _recipe(start: str, init: str, alpha: str, critic: str, w: str, patience: int) -> list[str]:
+    return ["--search-start", start, "--grow-init", init, "--grow-alpha", alpha,
+            "--grow-critic", critic, "--grow-w", w, "--search-patience", str(patience)]
+
+
 RECIPES: dict[str, list[str]] = {
     # a fresh actor group and temperature, as from scratch; a failing search stops at 5k
-    "fresh": ["--grow-init", "fresh", "--grow-alpha", "reset", "--grow-critic", "search",
-              "--grow-w", "learned", "--search-patience", "5000"],
+    "fresh": _recipe("fresh", "fresh", "reset", "search", "learned", 5000),
     # paco's growth before this study: start at Φ w*, keep the search's α, search it all
-    "best": ["--grow-init", "best", "--grow-alpha", "search", "--grow-critic", "search",
-             "--grow-w", "learned", "--search-patience", "0"],
+    "best": _recipe("fresh", "best", "search", "search", "learned", 0),
     # as fresh, and w_new stays one-hot: the new groups alone learn, as a network from scratch
-    "fresh-fixed-w": ["--grow-init", "fresh", "--grow-alpha", "reset", "--grow-critic", "search",
-                      "--grow-w", "one-hot", "--search-patience", "5000"],
+    "fresh-fixed-w": _recipe("fresh", "fresh", "reset", "search", "one-hot", 5000),
     # the best point's start, but a fresh α and the early stop
-    "best-reset": ["--grow-init", "best", "--grow-alpha", "reset", "--grow-critic", "search",
-                   "--grow-w", "learned", "--search-patience", "5000"],
+    "best-reset": _recipe("fresh", "best", "reset", "search", "learned", 5000),
     # actor and critic both start at the best point: the actor's new groups at Φ w*, the
     # critic's at the shared critic composed at w* (results section 5, the search traces)
-    "best-shared": ["--grow-init", "best", "--grow-alpha", "search", "--grow-critic", "shared",
-                    "--grow-w", "one-hot", "--search-patience", "5000"],
+    "best-shared": _recipe("fresh", "best", "search", "shared", "one-hot", 5000),
     # search and growth both start where the best candidate is: the search with a copy of the
     # shared critic and the candidate's temperature, growth at Φ w* with the critic the search
     # trained; a search whose best success has not risen for 5k steps gives up
-    "keep": ["--search-start", "candidate", "--grow-init", "best", "--grow-alpha", "search",
-             "--grow-critic", "search", "--grow-w", "one-hot", "--search-patience", "5000"],
+    "keep": _recipe("candidate", "best", "search", "search", "one-hot", 5000),
+    # a fresh search that may improve the candidate (stopping once its best success has not
+    # risen for 10k steps), then growth from the best point with the shared critic there
+    "best-shared-p10k": _recipe("fresh", "best", "search", "shared", "one-hot", 10000),
     # everything new starts as from scratch: actor and critic groups, α, and w_new one-hot;
     # only the replay buffer (the search's transitions) is kept
-    "scratch": ["--grow-init", "fresh", "--grow-alpha", "reset", "--grow-critic", "fresh",
-                "--grow-w", "one-hot", "--search-patience", "5000"],
+    "scratch": _recipe("fresh", "fresh", "reset", "fresh", "one-hot", 5000),
 }
 THRESHOLD = 0.8
 
