@@ -139,13 +139,17 @@ class TaskLearner:
         self.updates = 0
         self.log = UpdateLog(task)
 
-    def step(self, view: MultiTaskSAC) -> None:
+    def step(self, view: MultiTaskSAC) -> dict[str, Tensor] | None:
         """Act with the view's stochastic policy, store, and update once the buffer holds
-        ``warmup`` transitions: `paco train`'s step (`ReplayLoop`) on one task."""
+        ``warmup`` transitions: `paco train`'s step (`ReplayLoop`) on one task. Returns the
+        update's stats, or None before updates begin."""
         self.loop.collect(view.explore(self.loop.obs, self.rng))
-        if self.loop.buffer.size >= self.warmup:
-            self.log.add(self.loop.learn(view, self.batch))
-            self.updates += 1
+        if self.loop.buffer.size < self.warmup:
+            return None
+        stats = self.loop.learn(view, self.batch)
+        self.log.add(stats)
+        self.updates += 1
+        return stats
 
     def run(self, view: MultiTaskSAC, steps: int, eval_every: int,
             evaluate: Callable[[int], bool], bar: tqdm) -> int:

@@ -71,14 +71,16 @@ def main() -> None:
         for key in ("critic_loss", "entropy", "q_mean"):
             seen.setdefault(key, []).append(float(stats[key].float().mean()))
 
-    def step(v) -> None:
-        learner.loop.collect(v.explore(learner.loop.obs, learner.rng))
-        if learner.loop.buffer.size >= learner.warmup:
-            record(learner.loop.learn(v, learner.batch))
-            learner.updates += 1
-            if learner.updates <= a.hold_w:
-                with torch.no_grad():
-                    v.composition.copy_(w0[None])
+    plain_step = learner.step
+
+    def step(v) -> None:  # the learner's step, recording its stats and holding w
+        stats = plain_step(v)
+        if stats is None:
+            return
+        record(stats)
+        if learner.updates <= a.hold_w:
+            with torch.no_grad():
+                v.composition.copy_(w0[None])
 
     def evaluate(at: int) -> bool:
         w = view.composition.detach()[0].clone()
