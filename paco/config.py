@@ -57,6 +57,11 @@ class EnvConfig:
     """Steps per episode. The paper used 150; Meta-World 3 defaults to 500."""
     reward_version: str = "v2"
     """Meta-World's ``reward_function_version``."""
+    drawer_open_weights: tuple[float, ...] = (1.0, 1.0)
+    """Weights of drawer-open's two v2 reward terms, caging and opening: its reward becomes
+    5 (a caging + b opening). (1, 1) is Meta-World's reward; a smaller caging weight lowers the
+    plateau of a hand held at the handle (Meta-World issue #480; PR #264 suggests 0.4, 1.6).
+    Other tasks are unchanged."""
     vector_strategy: str = "sync"
     """``sync`` steps the envs in this process; ``async`` in one subprocess per task."""
 
@@ -430,6 +435,11 @@ def validate(config: TrainConfig) -> TrainConfig:
         (e.goals in ("random", "fixed"), "env.goals must be random or fixed"),
         (e.benchmark in ("mt10", "mt50"), "env.benchmark must be mt10 or mt50"),
         (e.reward_version in ("v1", "v2"), "env.reward_version must be v1 or v2"),
+        (len(e.drawer_open_weights) == 2 and all(math.isfinite(w) and w >= 0
+                                                 for w in e.drawer_open_weights),
+         "env.drawer_open_weights must be two numbers >= 0 (caging, opening)"),
+        (e.drawer_open_weights == (1.0, 1.0) or e.reward_version == "v2",
+         "env.drawer_open_weights needs env.reward_version v2 (its terms are v2's)"),
         (e.vector_strategy in ("sync", "async"), "env.vector_strategy must be sync or async"),
         (1 <= e.episode_length <= 100_000, "env.episode_length must be in [1, 100000]"),
         (1 <= a.num_groups <= MAX_GROUPS, f"agent.num_groups (K) must be in [1, {MAX_GROUPS}]"),

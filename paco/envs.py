@@ -94,11 +94,27 @@ def _make_task_env(task: str, env: EnvConfig, seed: int, render: bool = False,
         **kwargs,
     )
     e = TimeLimit(OrderEnforcing(inner), max_episode_steps=env.episode_length)
+    if task == "drawer-open-v3" and tuple(env.drawer_open_weights) != (1.0, 1.0):
+        e = DrawerOpenReweighted(e, *env.drawer_open_weights)
     if env.goals == "fixed":
         # MT10-fixed: the first of the task's 50 seeded goals, for the whole run.
         e.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
         e.unwrapped.set_task(e.get_wrapper_attr("tasks")[0])
     return PlannedEpisodes(e) if planned else e
+
+
+class DrawerOpenReweighted(gym.Wrapper):
+    """drawer-open with its v2 reward's caging and opening terms weighted apart:
+    5 (caging · a + opening · b), from the terms Meta-World reports in ``info``."""
+
+    def __init__(self, env: gym.Env, caging: float, opening: float) -> None:
+        super().__init__(env)
+        self.caging, self.opening = caging, opening
+
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        reward = 5.0 * (self.caging * info["grasp_reward"] + self.opening * info["in_place_reward"])
+        return obs, reward, terminated, truncated, info
 
 
 class PlannedEpisodes(gym.Wrapper):
@@ -153,6 +169,7 @@ def metaworld_settings(env: EnvConfig) -> dict[str, object]:
     """The Meta-World settings recorded with every run."""
     return {
         "reward_function_version": env.reward_version,
+        "drawer_open_weights": list(env.drawer_open_weights),
         "max_episode_steps": env.episode_length,
         "goals": env.goals,
         "goal_observable": True,

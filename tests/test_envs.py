@@ -102,3 +102,47 @@ def test_task_lists_and_names():
     assert short_name("drawer-open-v3") == "drawer-open"
     with pytest.raises(PacoError, match="did you mean reach-v3"):
         resolve_task("raech-v3")
+
+
+def test_drawer_open_weights_reweight_the_two_v2_terms_of_its_reward():
+    """Meta-World's drawer-open reward is 5 (caging + opening); with weights (a, b) paco's is
+    5 (a caging + b opening), step for step along the scripted policy's pull (both terms move),
+    and the episode itself (observations, success) is unchanged."""
+    from metaworld.policies import SawyerDrawerOpenV3Policy
+
+    policy = SawyerDrawerOpenV3Policy()
+    runs = {}
+    for weights in ((1.0, 1.0), (0.4, 1.6)):
+        cfg = EnvConfig(tasks=("drawer-open-v3",), goals="fixed", episode_length=120,
+                        drawer_open_weights=weights)
+        env = _make_task_env("drawer-open-v3", cfg, seed=3)
+        obs, _ = env.reset(seed=0)
+        rows = []
+        for _ in range(120):
+            obs, reward, *_, info = env.step(policy.get_action(obs))
+            rows.append((obs.copy(), reward, info["grasp_reward"], info["in_place_reward"],
+                         info["success"]))
+        runs[weights] = rows
+    plain, weighted = runs[(1.0, 1.0)], runs[(0.4, 1.6)]
+    caging = np.array([r[2] for r in plain])
+    opening = np.array([r[3] for r in plain])
+    assert np.ptp(caging) > 0.1 and np.ptp(opening) > 0.5 and plain[-1][4] == 1.0
+    np.testing.assert_allclose([r[1] for r in plain], 5 * (caging + opening), rtol=1e-12)
+    np.testing.assert_allclose([r[1] for r in weighted], 5 * (0.4 * caging + 1.6 * opening),
+                               rtol=1e-12)
+    np.testing.assert_array_equal(np.stack([r[0] for r in plain]),
+                                  np.stack([r[0] for r in weighted]))
+
+
+@pytest.mark.parametrize(("setting", "message"), [
+    ("env.drawer_open_weights=1", "must be two numbers >= 0"),
+    ("env.drawer_open_weights=-1,2", "must be two numbers >= 0"),
+])
+def test_bad_drawer_open_weights_are_refused_in_one_line(setting, message):
+    from paco.config import apply_overrides, parse_set, preset, validate
+
+    with pytest.raises(PacoError, match=message):
+        validate(apply_overrides(preset("transfer"), parse_set([setting])))
+    with pytest.raises(PacoError, match="needs env.reward_version v2"):
+        validate(apply_overrides(preset("transfer"), parse_set(
+            ["env.drawer_open_weights=0.4,1.6", "env.reward_version=v1"])))
