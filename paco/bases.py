@@ -14,7 +14,9 @@ Developers ship or update a base with::
         --description "..."
 
 check every shipped file with ``python -m paco.bases verify``, and rewrite the table of
-checkpoints/README.md with ``python -m paco.bases table``.
+checkpoints/README.md with ``python -m paco.bases table``. ``python -m paco.bases park RUN_DIR``
+keeps an unfinished run the same way in ``checkpoints/in-progress/NAME`` (no manifest, no
+evaluation), so that a later session continues it from what the repository holds.
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ from paco.errors import PacoError
 
 SHIP_EPISODES = 50
 """Episodes per task of a shipped base's success table: all 50 goals of each task once."""
+IN_PROGRESS_ROOT = SHIPPED_ROOT / "in-progress"
+"""Where unfinished runs are parked between sessions, one folder below your own runs."""
 SOLVED = 0.8
 """Success from which the manifest counts a task as solved (paco extend's default threshold)."""
 
@@ -58,24 +62,59 @@ def read_manifest(folder: Path) -> dict[str, Any]:
         raise PacoError(f"cannot read {folder / MANIFEST_FILE}: {e}") from None
 
 
+def _cut_down(run_dir: Path, staging: Path) -> tuple[dict[str, Any], dict[str, Any], Path]:
+    """``run_dir``'s newest valid checkpoint without its buffer, config.json and metrics up to
+    it, written into a fresh ``staging``; returns the checkpoint, the config record and the
+    checkpoint file."""
+    from paco.run_folder import copy_run_files
+
+    ckpt = newest_valid_checkpoint(run_dir)
+    if ckpt is None:
+        raise PacoError(f"{run_dir} has no valid checkpoint")
+    shutil.rmtree(staging, ignore_errors=True)
+    file = save_step_checkpoint(staging, {k: v for k, v in ckpt.items() if k != "buffer"})
+    return ckpt, copy_run_files(run_dir, staging, ckpt["env_steps"]), file
+
+
+def _replace(staging: Path, dest: Path) -> None:
+    """Put the complete ``staging`` folder at ``dest``; an old ``dest`` goes only after."""
+    old = dest.with_name(f".{dest.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if dest.exists():
+        dest.rename(old)
+    staging.rename(dest)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def park(run_dir: Path, name: str | None = None) -> Path:
+    """Keep ``run_dir``'s newest checkpoint (without its buffer), config.json and metrics in
+    ``checkpoints/in-progress/NAME`` (NAME: the run folder's name), replacing an older copy only
+    once the new one is complete. ``paco train --resume checkpoints/in-progress/NAME --run-dir
+    checkpoints/NAME`` continues it."""
+    run_dir = Path(run_dir)
+    name = name or run_dir.resolve().name
+    if not name.replace("-", "").replace("_", "").isalnum():
+        raise PacoError(f"a parked run's name is letters, digits, - and _, not {name!r}")
+    dest = IN_PROGRESS_ROOT / name
+    if dest.resolve() == run_dir.resolve():
+        raise PacoError(f"{run_dir} is already the parked copy; park the run folder it continues")
+    staging = IN_PROGRESS_ROOT / f".{name}.staging"
+    _cut_down(run_dir, staging)
+    _replace(staging, dest)
+    return dest
+
+
 def ship(run_dir: Path, name: str, command: str, description: str,
          episodes: int = SHIP_EPISODES, init_noise: float | None = None) -> Path:
     """Make (or replace) the shipped base ``name`` from ``run_dir``'s newest checkpoint, measure
     it as ``paco eval --episodes EPISODES`` does, and write its manifest. The old base, if
     any, is replaced only once the new one is complete."""
     from paco.policy import evaluate_policy, load
-    from paco.run_folder import copy_run_files
 
     if not name.replace("-", "").isalnum():
         raise PacoError(f"a base's name is letters, digits and dashes, not {name!r}")
-    run_dir = Path(run_dir)
-    ckpt = newest_valid_checkpoint(run_dir)
-    if ckpt is None:
-        raise PacoError(f"{run_dir} has no valid checkpoint to ship")
     staging = SHIPPED_ROOT / f".{name}.staging"
-    shutil.rmtree(staging, ignore_errors=True)
-    file = save_step_checkpoint(staging, {k: v for k, v in ckpt.items() if k != "buffer"})
-    record = copy_run_files(run_dir, staging, ckpt["env_steps"])
+    ckpt, record, file = _cut_down(Path(run_dir), staging)
 
     result = evaluate_policy(load(file), episodes, EVAL_SEED, init_noise)
     cfg = record["config"]
@@ -97,6 +136,7 @@ def ship(run_dir: Path, name: str, command: str, description: str,
         "goals": cfg["env"]["goals"],
         "episode_length": cfg["env"]["episode_length"],
         "reward_version": cfg["env"]["reward_version"],
+        "drawer_open_weights": cfg["env"].get("drawer_open_weights", [1.0, 1.0]),
         "resumes": len(record.get("resumed", [])),
         "continued_from": record.get("forked_from", []),
         "evaluation": {
@@ -110,12 +150,8 @@ def ship(run_dir: Path, name: str, command: str, description: str,
         "versions": ckpt["versions"],
     }
     atomic_write_json(staging / MANIFEST_FILE, manifest)
-    dest, old = SHIPPED_ROOT / name, SHIPPED_ROOT / f".{name}.old"
-    shutil.rmtree(old, ignore_errors=True)
-    if dest.exists():
-        dest.rename(old)
-    staging.rename(dest)
-    shutil.rmtree(old, ignore_errors=True)
+    dest = SHIPPED_ROOT / name
+    _replace(staging, dest)
     return dest
 
 
@@ -176,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--description", required=True)
     s.add_argument("--episodes", type=int, default=SHIP_EPISODES)
     s.add_argument("--init-noise", type=float)
+    s = sub.add_parser("park", help="keep an unfinished run in checkpoints/in-progress/")
+    s.add_argument("run_dir", type=Path)
+    s.add_argument("--name", help="the parked folder's name (default: the run folder's)")
     sub.add_parser("verify", help="check every shipped base's file against its manifest")
     sub.add_parser("table", help="write the shipped bases' table into checkpoints/README.md")
     args = parser.parse_args(argv)
@@ -185,6 +224,11 @@ def main(argv: list[str] | None = None) -> int:
                         args.init_noise)
             print(json.dumps(read_manifest(dest)["evaluation"], indent=2))
             print(f"shipped {dest}")
+        elif args.what == "park":
+            dest = park(args.run_dir, args.name)
+            ckpt = run_checkpoints(dest)[-1]
+            print(f"parked {ckpt} ({ckpt.stat().st_size / 2**20:.1f} MiB, no buffer); continue "
+                  f"with `paco train --resume {dest} --run-dir checkpoints/{dest.name} --steps N`")
         elif args.what == "verify":
             for name in shipped_bases():
                 m = verify(name)

@@ -12,7 +12,8 @@ import pytest
 
 import paco
 import paco.checkpoint as checkpoint
-from paco.bases import SHIP_EPISODES, read_manifest, sha256, ship, verify
+from paco.bases import SHIP_EPISODES, park, read_manifest, sha256, ship, verify
+from paco.bases import main as bases_main
 from paco.buffer import TaskReplayBuffer
 from paco.checkpoint import SHIPPED_ROOT, read_checkpoint, run_checkpoints, shipped_bases
 from paco.cli import main
@@ -169,3 +170,35 @@ def test_a_fresh_clone_analyzes_and_evaluates_the_shipped_base(tmp_path, monkeyp
     assert "using the shipped base 'transfer'" in err
     assert report["checkpoint"] == str(SHIPPED_ROOT / "transfer" / shipped)
     assert set(report["success"]) == {"reach-v3", "door-open-v3", "drawer-open-v3"}
+
+
+def test_an_unfinished_run_is_parked_without_its_buffer_and_continues(tmp_path, monkeypatch,
+                                                                     capsys):
+    """``python -m paco.bases park RUN``: one checkpoint without the buffer, the same policy,
+    the metrics up to it; parking again replaces the copy; the copy continues elsewhere."""
+    monkeypatch.setattr("paco.bases.IN_PROGRESS_ROOT", tmp_path / "in-progress")
+    run = tmp_path / "long-run"
+    train(smoke(200, save_buffer=True), run, progress=False)
+    assert bases_main(["park", str(run)]) == 0
+    assert "parked" in capsys.readouterr().out
+    parked = tmp_path / "in-progress" / "long-run"
+    [file] = run_checkpoints(parked)
+    assert "buffer" in read_checkpoint(run_checkpoints(run)[-1])
+    assert "buffer" not in read_checkpoint(file) and file.name == "step_000000000200.ckpt"
+    assert (parked / "metrics.csv").read_text() == (run / "metrics.csv").read_text()
+    obs = np.random.default_rng(0).uniform(-1, 1, (5, 39)).astype(np.float32)
+    ours, theirs = paco.load(run), paco.load(parked)
+    for task in ours.tasks:
+        np.testing.assert_array_equal(ours.act(obs, task), theirs.act(obs, task))
+
+    train(smoke(400, save_buffer=True), run, resume=True, progress=False)
+    park(run)
+    assert [f.name for f in run_checkpoints(parked)] == ["step_000000000400.ckpt"]
+    assert not list((tmp_path / "in-progress").glob(".*"))  # no staging or old copy left
+    assert bases_main(["park", str(parked)]) == 2
+    assert "already the parked copy" in capsys.readouterr().err
+    mine = tmp_path / "mine"
+    assert main(["train", "--resume", str(parked), "--run-dir", str(mine), "--steps", "500",
+                 "--no-progress"]) == 0
+    assert "refilling" in capsys.readouterr().err
+    assert read_checkpoint(run_checkpoints(mine)[-1])["env_steps"] == 500
