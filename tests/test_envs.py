@@ -138,11 +138,14 @@ def test_drawer_open_weights_reweight_the_two_v2_terms_of_its_reward():
     ("env.drawer_open_weights=1", "must be two numbers >= 0"),
     ("env.drawer_open_weights=-1,2", "must be two numbers >= 0"),
 ])
-def test_bad_drawer_open_weights_are_refused_in_one_line(setting, message):
-    from paco.config import apply_overrides, parse_set, preset, validate
+def test_bad_drawer_open_weights_are_refused_in_one_line(setting, message, tmp_path, capsys):
+    """``paco train`` exits with 2 and one line naming the setting, before any run folder."""
+    from paco.cli import main
 
-    with pytest.raises(PacoError, match=message):
-        validate(apply_overrides(preset("transfer"), parse_set([setting])))
-    with pytest.raises(PacoError, match="needs env.reward_version v2"):
-        validate(apply_overrides(preset("transfer"), parse_set(
-            ["env.drawer_open_weights=0.4,1.6", "env.reward_version=v1"])))
+    for sets in ([setting], ["env.drawer_open_weights=0.4,1.6", "env.reward_version=v1"]):
+        args = ["train", "--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--no-progress"]
+        assert main(args + [x for s in sets for x in ("--set", s)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "Traceback" not in err
+        assert (message if sets == [setting] else "needs env.reward_version v2") in err
+        assert not (tmp_path / "run").exists()
