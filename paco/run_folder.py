@@ -14,6 +14,7 @@ import json
 import shutil
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,8 @@ from paco.checkpoint import (
     checkpoint_dir,
     copy_checkpoints,
     newest_readable,
+    read_checkpoint,
+    save_checkpoint,
 )
 from paco.config import TrainConfig, from_dict, to_dict
 from paco.envs import metaworld_settings
@@ -91,20 +94,44 @@ def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
         raise PacoError(f"cannot create run folder {run_dir}: {e.strerror}") from None
 
 
-def fork_run(source: Path, run_dir: Path, overwrite: bool = False) -> Path:
+def fork_run(source: Path, run_dir: Path, overwrite: bool = False,
+             config: TrainConfig | None = None) -> Path:
     """Start ``run_dir`` as a copy of ``source`` at its newest valid checkpoint (config.json,
     the metrics up to it, the checkpoint, best.ckpt), so that resuming it continues
-    ``source`` while ``source`` stays as it is. config.json records where it came from."""
-    read_run_config(source)  # a clear error if it is no run folder
+    ``source`` while ``source`` stays as it is. config.json records where it came from.
+
+    A ``config`` whose env settings differ from ``source``'s (a new reward, see
+    `paco.train_command.REWARD_FIELDS`) goes into the copy's config.json and checkpoint, and
+    the checkpoint leaves its replay buffer behind: its rewards were paid under the old
+    reward, so the copy refills the buffer with its current policy before updating again.
+    """
+    saved = read_run_config(source)  # a clear error if it is no run folder
     found = newest_readable(source)  # source is only read, never mended
     if found is None:
         raise PacoError(f"cannot resume: {source} has no valid checkpoint to continue from")
     file, env_steps = found
     prepare_run_dir(run_dir, resume=False, overwrite=overwrite)
+    entry: dict[str, Any] = {"run": str(source), "env_steps": env_steps,
+                             "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    new_env = config is not None and config.env != saved.env
+    if new_env:
+        old, new = to_dict(saved.env), to_dict(config.env)
+        entry["changed"] = {f"env.{k}": {"from": old[k], "to": new[k]}
+                            for k in new if new[k] != old[k]}
     forked = json.loads((source / CONFIG_FILE).read_text()).get("forked_from", [])
-    copy_run_files(source, run_dir, env_steps, forked_from=forked + [
-        {"run": str(source), "env_steps": env_steps, "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}])
+    record = copy_run_files(source, run_dir, env_steps, forked_from=forked + [entry])
     copy_checkpoints(file, source, run_dir)
+    if new_env:
+        atomic_write_json(run_dir / CONFIG_FILE, record | {
+            "config": to_dict(replace(saved, env=config.env)),
+            "metaworld": metaworld_settings(config.env)})
+        ckpt = read_checkpoint(file)
+        ckpt.pop("buffer", None)
+        ckpt["config"] = to_dict(replace(from_dict(ckpt["config"]), env=config.env))
+        save_checkpoint(checkpoint_dir(run_dir) / file.name, ckpt)
+        changes = ", ".join(f"{k} {v['from']} -> {v['to']}" for k, v in entry["changed"].items())
+        print(f"the copy trains on with {changes}; the replay buffer, paid under the old "
+              "reward, stays behind", file=sys.stderr)
     print(f"continuing {source} at {env_steps} env steps in {run_dir} ({source} is left as it is)",
           file=sys.stderr)
     return run_dir
@@ -154,24 +181,6 @@ def run_record(config: TrainConfig, tasks: list[str], device: object) -> dict[st
         "metaworld": metaworld_settings(config.env),
         "device": str(device),
     }
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 
 def read_run_config(run_dir: Path) -> TrainConfig:

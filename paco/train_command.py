@@ -158,13 +158,20 @@ def parse_fault(text: str | None, tasks: list[str]):
     return fault
 
 
-def resumed_config(args: argparse.Namespace, saved):
+REWARD_FIELDS = ("reward_version", "drawer_open_weights")
+"""The ``env.*`` settings a run continued in a new folder may change: they change the reward,
+not the learner, so the policy carries over and only its replay buffer (whose rewards are
+stale) is dropped."""
+
+
+def resumed_config(args: argparse.Namespace, saved, fork: bool = False):
     """The saved config of a run to resume, with ``--steps`` and the logging options if given.
 
     A resumed run keeps its config, so other options must describe the same run (``paco
     sweep`` repeats a trial's options when it resumes it); one that changes it is an error.
     What is logged (``log.*``: --log-every, --no-tensorboard, --wandb...) changes no result,
-    so it may change.
+    so it may change. A ``fork`` (a run continued in a new folder) may also change the reward
+    (`REWARD_FIELDS`).
     """
     from dataclasses import replace
 
@@ -172,14 +179,20 @@ def resumed_config(args: argparse.Namespace, saved):
 
     asked = train_config_from_args(args, base=None if args.preset else saved)
     old, new = flatten(to_dict(saved)), flatten(to_dict(asked))
-    changed = [f"{k} (the run has {old.get(k)!r})" for k in new
-               if new[k] != old.get(k) and not k.startswith("log.")
+    reward = {f"env.{name}" for name in REWARD_FIELDS}
+    changed = [k for k in new if new[k] != old.get(k) and not k.startswith("log.")
+               and not (fork and k in reward)
                and not (k == "total_steps" and args.steps is not None)]
     if changed:
-        raise PacoError("a resumed run keeps its config, and the options given change "
-                        f"{', '.join(changed)}; drop them (only --steps may change its length)")
+        hint = ("; to go on with another reward, continue it in a new folder: --run-dir NEW"
+                if reward & set(changed) else "")
+        listed = ", ".join(f"{k} (the run has {old.get(k)!r})" for k in changed)
+        raise PacoError(f"a resumed run keeps its config, and the options given change {listed};"
+                        f" drop them (only --steps may change its length){hint}")
     steps = saved.total_steps if args.steps is None else args.steps
-    return validate(replace(saved, total_steps=steps, log=asked.log))
+    env = replace(saved.env, **{name: getattr(asked.env, name) for name in REWARD_FIELDS}) \
+        if fork else saved.env
+    return validate(replace(saved, total_steps=steps, log=asked.log, env=env))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -190,14 +203,15 @@ def run(args: argparse.Namespace) -> int:
     from paco.train import train
 
     if args.resume:
-        run_dir = named(args.resume)
-        if args.run_dir is not None and args.run_dir.resolve() != run_dir.resolve():
-            run_dir = fork_run(run_dir, args.run_dir, overwrite=args.overwrite)
-        elif is_shipped(run_dir):
-            raise PacoError(f"{run_dir} is a base shipped with paco, which paco train does not "
+        source = named(args.resume)
+        fork = args.run_dir is not None and args.run_dir.resolve() != source.resolve()
+        if not fork and is_shipped(source):
+            raise PacoError(f"{source} is a base shipped with paco, which paco train does not "
                             f"change; continue it in a folder of your own: --resume "
                             f"{args.resume} --run-dir checkpoints/NAME")
-        cfg = resumed_config(args, read_run_config(run_dir))
+        cfg = resumed_config(args, read_run_config(source), fork=fork)
+        run_dir = (fork_run(source, args.run_dir, overwrite=args.overwrite, config=cfg)
+                   if fork else source)
     else:
         cfg = train_config_from_args(args)
         run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset or DEFAULT_PRESET, cfg)

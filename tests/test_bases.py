@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import paco
 import paco.checkpoint as checkpoint
@@ -135,6 +136,42 @@ def test_a_shipped_base_is_continued_in_a_folder_of_ones_own(tmp_path, monkeypat
     # the fork can be shipped in turn, and its manifest counts the resumes it took
     again = ship(mine, "tiny", "paco train --resume tiny --run-dir mine", "more", episodes=2)
     assert read_manifest(again)["resumes"] == 1 and len(run_checkpoints(again)) == 1
+
+
+def test_a_run_continued_in_a_new_folder_may_change_its_reward(tmp_path, sample_sizes, capsys):
+    """``--resume RUN --run-dir NEW --set env.drawer_open_weights=...``: the copy records the
+    new reward and leaves the buffer (paid under the old one) behind, refilling it before it
+    updates; RUN is untouched; in RUN's own folder, or for any other setting, it is refused."""
+    run, fork = tmp_path / "run", tmp_path / "fork"
+    train(smoke(200, save_buffer=True), run, progress=False)
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    weights = ["--set", "env.drawer_open_weights=0.4,1.6", "--steps", "400", "--no-progress"]
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run), *weights]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "env.drawer_open_weights" in err and "--run-dir NEW" in err and "\n" not in err
+    assert main(["train", "--resume", str(run), "--run-dir", str(fork), "--seed", "3",
+                 *weights]) == 2
+    assert "seed (the run has 0)" in capsys.readouterr().err and not fork.exists()
+
+    sample_sizes.clear()
+    assert main(["train", "--resume", str(run), "--run-dir", str(fork), *weights]) == 0
+    err = capsys.readouterr().err
+    assert "(1.0, 1.0) -> (0.4, 1.6)" in err and "refilling it with 50 env steps" in err
+    assert sample_sizes[0] <= 51 < 200 // 2  # the source's 100 rows per task did not come along
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    record = json.loads((fork / "config.json").read_text())
+    assert record["config"]["env"]["drawer_open_weights"] == [0.4, 1.6]
+    assert record["metaworld"]["drawer_open_weights"] == [0.4, 1.6]
+    assert record["forked_from"][-1]["changed"] == {
+        "env.drawer_open_weights": {"from": [1.0, 1.0], "to": [0.4, 1.6]}}
+    start = read_checkpoint(fork / "checkpoints" / "step_000000000200.ckpt")
+    assert "buffer" not in start
+    assert list(start["config"]["env"]["drawer_open_weights"]) == [0.4, 1.6]
+    source = read_checkpoint(run / "checkpoints" / "step_000000000200.ckpt")
+    for name, tensor in source["agent"].items():
+        assert torch.equal(tensor, start["agent"][name]), name  # the policy carries over
+    assert read_checkpoint(run_checkpoints(fork)[-1])["env_steps"] == 400
 
 
 def test_a_long_run_is_told_its_projected_time(monkeypatch, capsys):
