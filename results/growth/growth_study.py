@@ -2,7 +2,8 @@
 with each growth recipe, against the same task learned from scratch.
 
 For each task it trains from-scratch references (one-task ``paco train`` runs with the
-extension's SAC settings: the one-hot MLP, batch 384 / 3 = 128, the base's preset; one per
+extension's SAC settings: the one-hot MLP, batch 384 / 3 = 128, the base's preset, goals,
+episode length and target entropy; one per
 ``--reference-seeds``, and forward transfer is against their mean curve), then runs
 ``paco extend`` on the shipped base with each recipe and seed, on the same evaluation grid and
 budget (``--search-steps`` + ``--grow-steps`` = ``--steps``). It writes one CSV row per run and
@@ -103,6 +104,18 @@ def restore_records(folder: Path, a: argparse.Namespace) -> None:
         shutil.copytree(kept, folder)
 
 
+def base_settings(base: str) -> list[str]:
+    """The base's settings that its extensions learn with and its preset may lack (goals,
+    episode length, target entropy), as options for the references, so that both sides of
+    the forward transfer learn the same task with the same SAC."""
+    from paco.checkpoint import load_checkpoint, named
+    from paco.config import from_dict
+
+    cfg = from_dict(load_checkpoint(named(base))[0]["config"])
+    return ["--goals", cfg.env.goals, "--episode-length", str(cfg.env.episode_length),
+            "--set", f"agent.target_entropy={cfg.agent.target_entropy}"]
+
+
 def reference(task: str, seed: int, a: argparse.Namespace) -> Path:
     """The from-scratch run of ``task``; trained (or continued) unless it is finished."""
     folder = a.runs / f"ref-{task}-s{seed}"
@@ -117,7 +130,8 @@ def reference(task: str, seed: int, a: argparse.Namespace) -> Path:
         cmd = ["paco", "train", "--resume", str(folder), "--steps", str(a.steps), "--no-progress"]
     else:
         cmd = ["paco", "train", "--preset", a.preset, "--tasks", task, "--variant", "mtsac",
-               "--set", "agent.batch_size=128", "--steps", str(a.steps), "--eval-every",
+               "--set", "agent.batch_size=128", *base_settings(a.base), "--steps", str(a.steps),
+               "--eval-every",
                str(a.eval_every), "--seed", str(seed), "--no-progress", "--no-tensorboard",
                "--run-dir", str(folder)]
     run(cmd, a.runs / f"ref-{task}-s{seed}.log", a)
