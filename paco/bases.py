@@ -113,6 +113,16 @@ def ship(run_dir: Path, name: str, command: str, description: str,
 
     if not name.replace("-", "").isalnum():
         raise PacoError(f"a base's name is letters, digits and dashes, not {name!r}")
+    from paco.evaluate import distinct_episodes
+    from paco.run_folder import read_run_config
+
+    saved = read_run_config(Path(run_dir))
+    noise = saved.eval_init_noise if init_noise is None else init_noise
+    if episodes > 1 and distinct_episodes(episodes, saved.env.goals, noise) == 1:
+        raise PacoError(f"{run_dir} has fixed goals and no start offset, so its {episodes} "
+                        f"evaluation episodes would be one episode {episodes} times; pass "
+                        "--init-noise 0.01 (the hand's start moved by up to 1 cm) to measure it "
+                        "on distinct episodes")
     staging = SHIPPED_ROOT / f".{name}.staging"
     ckpt, record, file = _cut_down(Path(run_dir), staging)
 

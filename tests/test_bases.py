@@ -209,6 +209,24 @@ def test_a_fresh_clone_analyzes_and_evaluates_the_shipped_base(tmp_path, monkeyp
     assert set(report["success"]) == {"reach-v3", "door-open-v3", "drawer-open-v3"}
 
 
+def test_a_fixed_goal_base_is_shipped_only_on_distinct_episodes(tmp_path, monkeypatch, capsys):
+    """Fixed goals and no start offset make every evaluation episode the same one: ship says
+    so in one line and leaves nothing behind; with --init-noise the manifest counts them."""
+    monkeypatch.setattr("paco.bases.SHIPPED_ROOT", tmp_path / "shipped")
+    run = tmp_path / "fixed"
+    cfg = smoke(200)
+    train(replace(cfg, env=replace(cfg.env, goals="fixed")), run, progress=False)
+    args = ["ship", str(run), "--name", "tiny", "--command", "c", "--description", "d",
+            "--episodes", "3"]
+    assert bases_main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "one episode 3 times" in err and "--init-noise 0.01" in err and "\n" not in err
+    assert not (tmp_path / "shipped").exists() or not any((tmp_path / "shipped").iterdir())
+    assert bases_main([*args, "--init-noise", "0.01"]) == 0
+    evaluation = read_manifest(tmp_path / "shipped" / "tiny")["evaluation"]
+    assert evaluation["distinct_episodes"] == 3 and evaluation["init_noise"] == 0.01
+
+
 def test_an_unfinished_run_is_parked_without_its_buffer_and_continues(tmp_path, monkeypatch,
                                                                      capsys):
     """``python -m paco.bases park RUN``: one checkpoint without the buffer, the same policy,
