@@ -466,10 +466,16 @@ def newest_readable(run_dir: Path) -> tuple[Path, int] | None:
     return None
 
 
-def copy_checkpoints(file: Path, source: Path, run_dir: Path) -> None:
-    """Put the checkpoint ``file`` of run ``source``, and ``source``'s best.ckpt if it has one,
-    into ``run_dir``, so that resuming ``run_dir`` continues from ``file``."""
-    atomic_write_bytes(checkpoint_dir(run_dir) / Path(file).name, Path(file).read_bytes())
+def copy_checkpoints(file: Path, source: Path, run_dir: Path,
+                     payload: dict[str, Any] | None = None) -> None:
+    """Put the checkpoint ``file`` of run ``source`` (or ``payload`` under its name: its
+    contents changed), and ``source``'s best.ckpt if it has one, into ``run_dir``, so that
+    resuming ``run_dir`` continues from ``file``."""
+    dest = checkpoint_dir(run_dir) / Path(file).name
+    if payload is None:
+        atomic_write_bytes(dest, Path(file).read_bytes())
+    else:
+        save_checkpoint(dest, payload)
     if best_checkpoint(source).exists():
         atomic_write_bytes(best_checkpoint(run_dir), best_checkpoint(source).read_bytes())
 

@@ -27,7 +27,6 @@ from paco.checkpoint import (
     copy_checkpoints,
     newest_readable,
     read_checkpoint,
-    save_checkpoint,
 )
 from paco.config import TrainConfig, from_dict, to_dict
 from paco.envs import metaworld_settings
@@ -120,15 +119,16 @@ def fork_run(source: Path, run_dir: Path, overwrite: bool = False,
                             for k in new if new[k] != old[k]}
     forked = json.loads((source / CONFIG_FILE).read_text()).get("forked_from", [])
     record = copy_run_files(source, run_dir, env_steps, forked_from=forked + [entry])
-    copy_checkpoints(file, source, run_dir)
+    payload = None
     if new_env:
         atomic_write_json(run_dir / CONFIG_FILE, record | {
             "config": to_dict(replace(saved, env=config.env)),
             "metaworld": metaworld_settings(config.env)})
-        ckpt = read_checkpoint(file)
-        ckpt.pop("buffer", None)
-        ckpt["config"] = to_dict(replace(from_dict(ckpt["config"]), env=config.env))
-        save_checkpoint(checkpoint_dir(run_dir) / file.name, ckpt)
+        payload = read_checkpoint(file)
+        payload.pop("buffer", None)
+        payload["config"] = to_dict(replace(from_dict(payload["config"]), env=config.env))
+    copy_checkpoints(file, source, run_dir, payload)
+    if new_env:
         changes = ", ".join(f"{k} {v['from']} -> {v['to']}" for k, v in entry["changed"].items())
         print(f"the copy trains on with {changes}; the replay buffer, paid under the old "
               "reward, stays behind", file=sys.stderr)
