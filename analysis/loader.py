@@ -30,6 +30,7 @@ from paco.envs import BENCHMARKS, short_name
 from paco.errors import PacoError
 from paco.nn import NETWORKS
 from paco.policy import Policy, load
+from paco.provenance import recorded_path
 
 METHOD_NAMES = {
     "paco": "PaCo",
@@ -341,7 +342,7 @@ def load_extension(path: Path) -> Extension:
         raise PacoError(f"{file}: options.search_steps, grow_steps and base_policy_floats must "
                         "be numbers") from None
     return Extension(file, stages, tasks, labels, success,
-                     Path(base) if isinstance(base, str) else None, budget,
+                     recorded_path(base) if isinstance(base, str) else None, budget,
                      method=str(options.get("method", "paco")), base_policy_floats=floats)
 
 

@@ -56,6 +56,7 @@ from paco.errors import PacoError
 from paco.evaluate import distinct_episodes, evaluate_planned, plan_episodes
 from paco.logger import RunLogger, run_logger
 from paco.nn import NETWORKS
+from paco.provenance import portable_path, recorded_path
 from paco.run_folder import run_record
 
 SCORE_SEED = 2_000_003
@@ -272,10 +273,10 @@ def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base_fil
     path = save_step_checkpoint(out, payload, keep=1)
     atomic_write_json(out / CONFIG_FILE, run_record(config, list(config.env.tasks), "cpu") | {
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "extended_from": str(base_file),
+        "extended_from": portable_path(base_file),
     })
-    record["checkpoint"] = str(path)
-    atomic_write_json(out / EXTENSION_FILE, record)
+    record["checkpoint"] = portable_path(path)
+    atomic_write_json(out / EXTENSION_FILE, record | {"report": portable_path(out / EXTENSION_FILE)})
 
 
 def _log_success(logger: RunLogger, env_steps: int, tasks: list[str], success: np.ndarray,
@@ -344,12 +345,12 @@ def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
     episodes = opts.eval_episodes or base.config.eval_episodes
     success, probe = success_table(base.agent, base.config, base.tasks, episodes)
     record: dict[str, Any] = {
-        "base_checkpoint": str(base.file),
+        "base_checkpoint": portable_path(base.file),
         "base_tasks": base.tasks,
         "base_policy_floats": policy_floats(base.agent),
         "new_tasks": new_tasks,
         "options": asdict(opts),
-        "references": {t: str(r) for t, r in (reference_runs or {}).items()},
+        "references": {t: portable_path(r) for t, r in (reference_runs or {}).items()},
         "eval_seed": EVAL_SEED,
         "eval_distinct_episodes": distinct_episodes(episodes, base.config.env.goals,
                                                     base.config.eval_init_noise),
@@ -395,7 +396,7 @@ def resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Pa
         raise PacoError(f"--resume {out}: no stage finished, so nothing was saved to resume "
                         "from; start it again with a new --out")
     current = load_base(out)
-    recorded = {t: Path(r) for t, r in record.get("references", {}).items()}
+    recorded = {t: recorded_path(r) for t, r in record.get("references", {}).items()}
     for task, run in recorded.items():
         if task not in references and task in planned[len(done):]:
             if run.exists():
@@ -403,7 +404,7 @@ def resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Pa
             else:
                 print(f"note: the reference of {task}, {run}, is gone; no forward transfer "
                       "for it", file=sys.stderr)
-    record["references"] = {t: str(r) for t, r in (recorded | reference_runs).items()}
+    record["references"] = {t: portable_path(r) for t, r in (recorded | reference_runs).items()}
     record["report"] = str(out / EXTENSION_FILE)  # the folder may have moved since
     print(f"resuming {out}: {len(done)} of {len(planned)} stages done; next: "
           f"{planned[len(done)]}", flush=True)

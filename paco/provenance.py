@@ -9,6 +9,9 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
+"""The folder paco's source lies in: a clone's root, where records name paths from."""
+
 
 def versions() -> dict[str, str]:
     """Versions of paco and of what its results depend on, with paco's git commit."""
@@ -27,7 +30,7 @@ def source_commit() -> str | None:
     """The git commit of the source tree this process imported paco from, ending in
     ``+dirty`` when tracked files differ from it; None when paco is not run from a git
     checkout of its own (an installed wheel). Read once: later edits are not what runs."""
-    root = Path(__file__).resolve().parents[1]
+    root = REPO_ROOT
 
     def git(*args: str) -> str | None:
         try:
@@ -43,3 +46,19 @@ def source_commit() -> str | None:
     head = git("rev-parse", "HEAD")
     dirty = git("status", "--porcelain", "--untracked-files=no")
     return None if head is None else head + ("+dirty" if dirty else "")
+
+
+def portable_path(path: Path | str) -> str:
+    """``path`` as a record names it: relative to the repository root when it lies inside it
+    (so that a record reads the same on every clone and machine), else as given."""
+    try:
+        return Path(path).resolve().relative_to(REPO_ROOT).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def recorded_path(name: str) -> Path:
+    """A path a record names: as it is when it exists from here, else from the repository
+    root (where `portable_path` wrote it from)."""
+    path = Path(name)
+    return path if path.is_absolute() or path.exists() else REPO_ROOT / path

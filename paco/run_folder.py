@@ -32,7 +32,7 @@ from paco.config import TrainConfig, from_dict, to_dict
 from paco.envs import metaworld_settings
 from paco.errors import PacoError
 from paco.logger import new_wandb_id
-from paco.provenance import versions
+from paco.provenance import portable_path, versions
 
 
 class MetricsLog:
@@ -110,7 +110,7 @@ def fork_run(source: Path, run_dir: Path, overwrite: bool = False,
         raise PacoError(f"cannot resume: {source} has no valid checkpoint to continue from")
     file, env_steps = found
     prepare_run_dir(run_dir, resume=False, overwrite=overwrite)
-    entry: dict[str, Any] = {"run": str(source), "env_steps": env_steps,
+    entry: dict[str, Any] = {"run": portable_path(source), "env_steps": env_steps,
                              "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     new_env = config is not None and config.env != saved.env
     if new_env:
