@@ -3,7 +3,7 @@ it earns if its hand is made to pull (action y = -1 from a step on, the rest as 
 acts), and what Meta-World's scripted policy earns, per step, under the v2 reward and under
 reweighted terms (``env.drawer_open_weights``). One fixed-goal episode each, deterministic.
 
-    python results/transfer/drawer_open_plateau.py --checkpoint checkpoints/in-progress/transfer-more
+    python results/transfer/drawer_open_plateau.py --checkpoint transfer
 """
 
 from __future__ import annotations
