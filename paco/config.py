@@ -22,6 +22,7 @@ from typing import Any
 
 from paco.counts import count
 from paco.errors import PacoError
+from paco.migrate import CONFIG_FORMAT, migrate
 
 EXTREME_LOSSES = ("mask_reset", "mask", "off")
 VARIANTS: dict[str, dict[str, str]] = {
@@ -179,25 +180,6 @@ the task, not vary its episodes."""
 MAX_GROUPS = 1024
 """The largest K a config may hold (``paco extend`` keeps grown runs within it too)."""
 
-LEGACY: dict[str, Any] = {
-    "buffer_per_task": 0,
-    "warmup_actions": "uniform",
-    "agent.alpha_lr": 3e-4,
-    "agent.log_alpha_min": None,
-    "agent.log_alpha_max": None,
-    "agent.target_entropy": -4.0,
-    "agent.extreme_test": "split",
-    "agent.std_transform": "tanh",
-    "agent.init": "torch",
-    "agent.composition_init": "row_sum_one",
-    "agent.composition_critic_weight": 1.0,
-}
-"""paco's own values of the settings where the official code differs, by dotted key: a saved
-config without one of these keys predates it, so `from_dict` gives it this value and the run
-loads as it was made. The ``quick`` and ``smoke`` presets use all of them (the history is in
-CHANGELOG.md)."""
-
-
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp)).replace("typing.", "")
 
@@ -291,39 +273,49 @@ def _expand_variant(flat: dict[str, Any]) -> dict[str, Any]:
     return {f"agent.{key}": value for key, value in VARIANTS[name].items()} | flat
 
 
-def _legacy(config: TrainConfig) -> TrainConfig:
-    """``config`` with every `LEGACY` setting."""
-    return _apply(config, LEGACY)
-
+CPU_AGENT = {"alpha_lr": 3e-4, "log_alpha_min": None, "log_alpha_max": None,
+             "target_entropy": -4.0, "extreme_test": "split", "std_transform": "tanh",
+             "init": "torch", "composition_init": "row_sum_one", "composition_critic_weight": 1.0}
+"""The agent settings of the small CPU presets where they differ from the official code's (its
+values are the defaults): a smooth std, nn.Linear's initialisation, W rows summing to one, the
+critic and actor weighing equally in W's gradient, the critic and actor losses tested against
+ε apart, no clamp on log α, α learning as fast as the networks, and -|A| as target entropy."""
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
     # Three tasks that multi-task SAC learns within this budget on a 2-core CPU. The paper's
     # transfer base set (reach, door-open, drawer-open) learned only reach in 240k steps there;
     # drawer-close is left out because `paco extend` demonstrates it as the new task.
-    "quick": _legacy(TrainConfig(
+    "quick": TrainConfig(
         env=EnvConfig(tasks=("reach-v3", "handle-press-v3", "window-close-v3")),
-        agent=AgentConfig(num_groups=3, hidden=(128, 128), batch_size=384),
+        agent=AgentConfig(num_groups=3, hidden=(128, 128), batch_size=384, **CPU_AGENT),
         total_steps=300_000,
         exploration_steps=1500,
+        warmup_actions="uniform",
         buffer_size=300_000,
+        buffer_per_task=0,
         eval_every=30_000,
         eval_episodes=10,
-    )),
-    "smoke": _legacy(TrainConfig(
+    ),
+    # The smallest real run, for tests and trying the wiring: seconds on a CPU.
+    "smoke": TrainConfig(
         env=EnvConfig(tasks=("reach-v3", "push-v3"), episode_length=50),
-        agent=AgentConfig(num_groups=2, hidden=(32, 32), batch_size=32),
+        agent=AgentConfig(num_groups=2, hidden=(32, 32), batch_size=32, **CPU_AGENT),
         total_steps=400,
         exploration_steps=50,
+        warmup_actions="uniform",
         buffer_size=1000,
+        buffer_per_task=0,
         eval_every=200,
         eval_episodes=1,
         log=LogConfig(every=50),
-    )),
+    ),
 }
 OFFICIAL: dict[str, Any] = {
-    k: v for k, v in flatten(dataclasses.asdict(TrainConfig())).items() if k in LEGACY}
-"""The official code's value of every `LEGACY` key: the defaults, which the paper preset has."""
+    k: v for k, v in flatten(dataclasses.asdict(TrainConfig())).items()
+    if k in {"buffer_per_task", "warmup_actions"} | {f"agent.{key}" for key in CPU_AGENT}}
+"""The official code's value of every setting where the small CPU presets differ from it:
+the defaults, which the paper preset has."""
 PRESETS["quick-official"] = _apply(PRESETS["quick"], OFFICIAL)
 # The paper's transfer base set (A.3.1), with the official settings, for
 # `paco extend --new-task drawer-close-v2`. Fixed goals (MT10-fixed, the setting of the
@@ -351,17 +343,19 @@ def replay_capacity(config: TrainConfig, num_tasks: int) -> int:
 
 
 def to_dict(config: Any) -> dict[str, Any]:
-    """A JSON-ready dict of a config (tuples become lists)."""
-    return dataclasses.asdict(config)
+    """A JSON-ready dict of a config (tuples become lists); a whole run's config carries its
+    ``format`` (`paco.migrate`)."""
+    data = dataclasses.asdict(config)
+    return data | {"format": CONFIG_FORMAT} if isinstance(config, TrainConfig) else data
 
 
 def from_dict(data: dict[str, Any]) -> TrainConfig:
     """Rebuild a `TrainConfig` from `to_dict` output; unknown keys are an error.
 
-    A key that ``data`` lacks takes its `LEGACY` value if it has one (a run's config.json or
-    checkpoint from before that key then loads as the run was made), else its default.
+    An older format is migrated first (`paco.migrate`: a run's config.json or checkpoint from
+    before a key existed loads as the run was made); a key still missing takes its default.
     """
-    return _apply(TrainConfig(), LEGACY | _expand_variant(flatten(data)))
+    return _apply(TrainConfig(), _expand_variant(migrate(flatten(data))))
 
 
 def apply_overrides(config: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:

@@ -4,6 +4,7 @@ start or resume). Heavy imports wait until `run`."""
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import textwrap
 import time
@@ -16,6 +17,25 @@ from paco.errors import PacoError
 
 DEFAULT_PRESET = "paper"
 
+_LITERAL = re.compile(r"``([^`]+?)``")
+_REFERENCE = re.compile(r"(?::[\w:]+:)?`([^`]+?)`")
+
+
+def plain_text(doc: str) -> str:
+    """``doc`` without its reStructuredText inline markup, for ``--help``: a ``literal``
+    becomes 'literal' and a `reference` (or :role:`reference`) its bare name, where a terminal
+    would otherwise show the backticks as typed."""
+    return _REFERENCE.sub(r"\1", _LITERAL.sub(r"'\1'", doc))
+
+
+def preset_default(key: str) -> str:
+    """``(default: the preset's; paper: VALUE)`` for the dotted config ``key``."""
+    from paco.config import PRESETS, flatten, to_dict
+
+    value = flatten(to_dict(PRESETS[DEFAULT_PRESET]))[key]
+    shown = f"{value:,}" if isinstance(value, int) and not isinstance(value, bool) else value
+    return f"(default: the preset's; {DEFAULT_PRESET}: {shown})"
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """``paco train``'s description, its epilog (the presets and every config key) and its
@@ -24,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     rows = "\n".join(
         f"  {name:<32} {tp:<12} {default}"
-        + "".join(f"\n      {line}" for line in textwrap.wrap(doc, 82))
+        + "".join(f"\n      {line}" for line in textwrap.wrap(plain_text(doc), 82))
         for name, tp, default, doc in field_docs())
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.description = (
@@ -40,8 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "  transfer: reach, door-open, drawer-open (fixed goals), the base of the paper's\n"
         "    transfer experiment; 1.8M steps\n"
         "  smoke: a few hundred steps, for tests\n"
-        "  quick and smoke keep paco's earlier values of the keys in README's table of\n"
-        "  the official settings (Presets)\n\n"
+        "  quick and smoke use paco's CPU settings where the official code differs (the\n"
+        "  manual's official settings page lists both)\n\n"
         f"config keys for --set and --config (name, type, default in the paper preset):\n{rows}"
     )
     add_train_options(p)
@@ -59,37 +79,61 @@ def add_train_options(p: argparse._ActionsContainer, *,
         if flags[0].lstrip("-").replace("-", "_") not in skip:
             added.append(p.add_argument(*flags, **kwargs))
 
-    add("--preset", help="named configuration (default: paper)")
-    add("--config", type=Path, help="TOML file with [env] and [agent] tables")
+    from paco.config import PRESETS, variant_name
+
+    paper_variant = variant_name(PRESETS[DEFAULT_PRESET].agent)
+    add("--preset", help=f"named configuration, listed below (default: {DEFAULT_PRESET})")
+    add("--config", type=Path,
+        help="TOML file whose [env], [agent] and [log] tables and top-level keys override the "
+             "preset's (default: none)")
     add("--set", action="append", default=[], metavar="KEY=VALUE",
-        help="override one config key, e.g. --set agent.num_groups=3 (repeatable)")
-    add("--benchmark", choices=["mt10", "mt50"])
-    add("--tasks", help="comma-separated Meta-World tasks (instead of --benchmark)")
-    add("--goals", choices=["random", "fixed"])
-    add("--variant", choices=["paco", "maskout", "vanilla", "mtsac"])
-    add("--steps", type=count, help="total env steps over all tasks")
-    add("--seed", type=count)
-    add("--device", help="auto, cpu or cuda")
-    add("--episode-length", type=count)
-    add("--eval-every", type=count, help="env steps between evaluations")
-    add("--eval-episodes", type=count, help="evaluation episodes per task")
+        help="override one config key, e.g. --set agent.num_groups=3 (repeatable; default: none)")
+    add("--benchmark", choices=["mt10", "mt50"],
+        help="train on this Meta-World benchmark's 10 or 50 tasks, in place of the preset's task "
+             f"list {preset_default('env.benchmark')}")
+    add("--tasks", help="comma-separated Meta-World tasks, in place of --benchmark's "
+                        "(default: the preset's; paper: none, so its benchmark's)")
+    add("--goals", choices=["random", "fixed"],
+        help="random: a new goal of the task's 50 every episode (MT10-rand); fixed: one goal per "
+             f"task (MT10-fixed) {preset_default('env.goals')}")
+    add("--variant", choices=["paco", "maskout", "vanilla", "mtsac"],
+        help="the method: paco (PaCo: a task with an extreme loss is masked out and its w "
+             "reset), maskout (masked only), vanilla (neither), mtsac (Multi-Task SAC: one MLP "
+             f"with a one-hot task input) (default: the preset's; {DEFAULT_PRESET}: "
+             f"{paper_variant})")
+    add("--steps", type=count,
+        help=f"total env steps over all tasks {preset_default('total_steps')}")
+    add("--seed", type=count,
+        help="seed of the networks' initialisation, the sampling and the episodes' "
+             f"goals {preset_default('seed')}")
+    add("--device", help=f"auto (a GPU if torch sees one), cpu, cuda or cuda:N "
+                         f"{preset_default('device')}")
+    add("--episode-length", type=count,
+        help="env steps per episode; the paper used 150, Meta-World 3's own is 500 "
+             f"{preset_default('env.episode_length')}")
+    add("--eval-every", type=count,
+        help=f"env steps between evaluations (and checkpoints) {preset_default('eval_every')}")
+    add("--eval-episodes", type=count,
+        help=f"evaluation episodes per task {preset_default('eval_episodes')}")
     add("--save-buffer", action="store_true",
         help="store the replay buffer in checkpoints (exact resume, larger files)")
-    add("--log-every", type=count, help="env steps between points of the training curves")
+    add("--log-every", type=count,
+        help=f"env steps between points of the training curves {preset_default('log.every')}")
     add("--no-tensorboard", action="store_true",
         help="write no TensorBoard event files (RUN/tb/, on by default)")
     add("--wandb", action="store_true",
         help="log the training curves to Weights & Biases too (pip install -e '.[wandb]'; "
              "WANDB_MODE=offline works without network)")
-    add("--wandb-project", help="W&B project (default: paco)")
-    add("--wandb-group", help="W&B run group (paco sweep: the sweep's name)")
+    add("--wandb-project", help=f"W&B project {preset_default('log.wandb_project')}")
+    add("--wandb-group", help="W&B run group (default: none; paco sweep: the sweep's name)")
     add("--run-dir", type=Path, help="run folder (default: checkpoints/<run name>)")
     add("--resume", type=Path, metavar="RUN_DIR",
         help="continue a stopped run (or a shipped base, by name); with --run-dir, continue "
-             "it in that new folder and leave RUN_DIR as it is")
+             "it in that new folder and leave RUN_DIR as it is (default: start a new run)")
     add("--overwrite", action="store_true", help="replace an existing --run-dir")
     add("--inject-fault", metavar="TASK@STEP:SCALE",
-        help="multiply TASK's critic loss by SCALE from env step STEP on (stability tests)")
+        help="multiply TASK's critic loss by SCALE from env step STEP on, for stability tests "
+             "(default: none)")
     add("--no-progress", action="store_true", help="hide the progress bar")
     return added
 

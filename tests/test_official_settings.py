@@ -1,8 +1,9 @@
-"""The settings where paco follows the official PaCo code, and paco's own (`LEGACY`) values.
+"""The settings where paco follows the official PaCo code, the small CPU presets' own values,
+and old configs' migrations (`paco.migrate`).
 
 Every key gets a short real check of what it controls; the presets are read; a run folder
-whose config lacks these keys (tests/data/legacy-smoke) still loads, evaluates and resumes as
-the run it was.
+whose config lacks these keys (tests/data/legacy-smoke, format 1) still loads, evaluates and
+resumes as the run it was.
 """
 
 import copy
@@ -25,7 +26,7 @@ from paco.bench import random_batch
 from paco.checkpoint import agent_from_checkpoint, read_checkpoint, run_checkpoints
 from paco.cli import main as cli_main
 from paco.config import (
-    LEGACY,
+    CPU_AGENT,
     PRESETS,
     AgentConfig,
     LogConfig,
@@ -41,6 +42,7 @@ from paco.config import (
 from paco.envs import ACTION_DIM, OBS_DIM
 from paco.errors import PacoError
 from paco.fastpath import one_blas_thread
+from paco.migrate import CONFIG_FORMAT, FORMAT_1_MISSING, migrate
 from paco.nn import CLIPPED_LOG_STD_MAX, CLIPPED_LOG_STD_MIN, NETWORKS
 from paco.run_folder import read_run_config
 from paco.train import train
@@ -58,10 +60,13 @@ OFFICIAL = {
     "agent.composition_init": "normal",  # TaskEncodingNetwork, last_kernel_initializer=None
     "agent.composition_critic_weight": 0.5,  # TD loss zero-padded on step 2 of 2, then averaged
 }
-"""The official code's value of every key in `LEGACY` (paco/examples/
+"""The official code's value of every key where the small CPU presets differ (paco/examples/
 metaworld_mt10_paco_conf.py and the PaCo_ALF fork of ALF)."""
 LEGACY_RUN = Path(__file__).parent / "data" / "legacy-smoke"
-"""A smoke run whose config.json and checkpoint lack the `LEGACY` keys (tests/data/README.md)."""
+"""A smoke run whose config.json and checkpoint lack the `OFFICIAL` keys (tests/data/README.md)."""
+CPU_VALUES = {"buffer_per_task": 0, "warmup_actions": "uniform"} | {
+    f"agent.{k}": v for k, v in CPU_AGENT.items()}
+"""The quick and smoke presets' values of the `OFFICIAL` keys."""
 T = 3
 
 
@@ -79,8 +84,8 @@ def flat(config: TrainConfig) -> dict:
 
 # ----------------------------------------------------------------------------- presets
 
-def test_every_key_has_an_official_and_a_legacy_value():
-    assert set(OFFICIAL) == set(LEGACY)
+def test_every_key_has_an_official_and_a_cpu_preset_value():
+    assert set(OFFICIAL) == set(CPU_VALUES) == set(FORMAT_1_MISSING)
     assert config_module.OFFICIAL == OFFICIAL
 
 
@@ -91,10 +96,10 @@ def test_paper_preset_and_the_defaults_are_the_official_set_up():
     assert PRESETS["paper"] == TrainConfig()
 
 
-def test_quick_and_smoke_keep_the_earlier_settings_and_quick_official_does_not():
+def test_quick_and_smoke_use_the_cpu_settings_and_quick_official_does_not():
     for name in ("quick", "smoke"):
         values = flat(preset(name))
-        assert {k: values[k] for k in LEGACY} == LEGACY
+        assert {k: values[k] for k in CPU_VALUES} == CPU_VALUES
     quick, official = flat(preset("quick")), flat(preset("quick-official"))
     assert {k: official[k] for k in OFFICIAL} == OFFICIAL
     assert {k: v for k, v in official.items() if k not in OFFICIAL} == \
@@ -130,8 +135,9 @@ def test_help_lists_and_documents_every_new_key(capsys):
 # ----------------------------------------------------------------------------- old runs
 
 def old_config_dict() -> dict:
-    """`to_dict` of a config without the `LEGACY` keys, α lr 3e-4."""
+    """`to_dict` of a format-1 config without the `OFFICIAL` keys, α lr 3e-4."""
     data = to_dict(TrainConfig())
+    del data["format"]
     for key in OFFICIAL:
         section, _, name = key.rpartition(".")
         (data[section] if section else data).pop(name)
@@ -142,10 +148,26 @@ def old_config_dict() -> dict:
 def test_an_old_config_dict_means_the_old_behaviour():
     config = from_dict(old_config_dict())
     values = flat(config)
-    assert {k: values[k] for k in LEGACY} == LEGACY
+    assert {k: values[k] for k in FORMAT_1_MISSING} == FORMAT_1_MISSING
     agent = MultiTaskSAC(replace(config.agent, hidden=(8,)), 10, OBS_DIM, ACTION_DIM)
     assert agent.target_entropy == -4.0 and agent.actor.std_transform == "tanh"
     torch.testing.assert_close(agent.composition.detach().sum(1), torch.ones(10))
+
+
+def test_configs_carry_their_format_and_each_format_migrates():
+    data = to_dict(preset("smoke"))
+    assert data["format"] == CONFIG_FORMAT == 2
+    assert "format" not in to_dict(preset("smoke").agent)  # only a whole run's config has one
+    # format 2 keeps every value it holds; format 1 fills the keys it lacks, and only those
+    current = flatten(data)
+    assert migrate(current) == {k: v for k, v in current.items() if k != "format"}
+    lacking = {k: v for k, v in current.items() if k not in ("format", "agent.init")}
+    assert migrate(lacking) == lacking | {"agent.init": "torch"}
+    assert from_dict(old_config_dict()) != from_dict(to_dict(TrainConfig()))
+    assert from_dict(to_dict(TrainConfig())) == TrainConfig()
+    for bad in (3, "2", 0):
+        with pytest.raises(PacoError, match=f"format {bad!r}.*reads formats 1 to 2"):
+            from_dict(data | {"format": bad})
 
 
 def test_a_new_config_dict_round_trips():
@@ -165,7 +187,7 @@ def test_a_run_from_before_the_keys_loads_evaluates_and_resumes(legacy_run, caps
     assert "std_transform" not in saved["agent"] and "buffer_per_task" not in saved
     assert "log" not in saved  # it has no training-curve settings either
     config = read_run_config(legacy_run)
-    assert {k: flat(config)[k] for k in LEGACY} == LEGACY
+    assert {k: flat(config)[k] for k in FORMAT_1_MISSING} == FORMAT_1_MISSING
     assert config.log == LogConfig()
     policy = paco.load(legacy_run)
     assert policy.agent.actor.std_transform == "tanh" and policy.agent.target_entropy == -4.0
