@@ -76,8 +76,10 @@ def task_goals(task: str, seed: int) -> metaworld.MT1:
     return metaworld.MT1(task, seed=seed)
 
 
-def _make_task_env(task: str, env: EnvConfig, seed: int, render: bool = False,
-                   planned: bool = False) -> gym.Env:
+def make_task_env(task: str, env: EnvConfig, seed: int, render: bool = False,
+                  planned: bool = False) -> gym.Env:
+    """One task's env as paco trains on it: Meta-World's MT1 env with ``env``'s reward,
+    episode length and goal setting (``planned``: its episodes can be planned for evaluation)."""
     kwargs = {}
     if render:
         kwargs = {"render_mode": "rgb_array", "camera_name": "corner"}
@@ -155,14 +157,14 @@ def make_vector_env(tasks: Sequence[str], env: EnvConfig, seed: int,
                     planned: bool = False) -> gym.vector.VectorEnv:
     """One sub-env per task; ``seed`` fixes the goal sets, so train and eval share goals.
     ``planned`` makes evaluation envs (`PlannedEpisodes`)."""
-    fns = [partial(_make_task_env, t, env, seed, planned=planned) for t in tasks]
+    fns = [partial(make_task_env, t, env, seed, planned=planned) for t in tasks]
     cls = gym.vector.AsyncVectorEnv if env.vector_strategy == "async" else gym.vector.SyncVectorEnv
     return cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
 def make_render_env(task: str, env: EnvConfig, seed: int) -> gym.Env:
     """A single task env that renders RGB frames offscreen (for videos)."""
-    return _make_task_env(task, env, seed, render=True)
+    return make_task_env(task, env, seed, render=True)
 
 
 def metaworld_settings(env: EnvConfig) -> dict[str, object]:

@@ -274,17 +274,11 @@ def test_unusable_paths_are_one_line(capsys, tmp_path, smoke_run):
 
 
 def _craft(path, payload):
-    import hashlib
-    import io
+    """A checkpoint file that passes every integrity check but holds ``payload``: written by
+    the format's own writer, so that only its contents are wrong."""
+    from paco.checkpoint import save_checkpoint
 
-    import torch
-
-    from paco.checkpoint import MAGIC
-
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    body = buf.getvalue()
-    path.write_bytes(MAGIC + hashlib.sha256(body).hexdigest().encode() + b"\n" + body)
+    save_checkpoint(path, payload)
     return path
 
 

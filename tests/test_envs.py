@@ -7,7 +7,7 @@ import pytest
 from paco.config import EnvConfig
 from paco.envs import (
     BENCHMARKS,
-    _make_task_env,
+    make_task_env,
     make_vector_env,
     resolve_task,
     short_name,
@@ -37,7 +37,7 @@ def test_paco_builds_the_env_that_gym_make_builds(goals):
     """Step for step the env of Meta-World's own entry point, over episodes and resets, and
     the goals are drawn once per (task, seed)."""
     env_cfg = EnvConfig(tasks=("door-close-v3",), goals=goals, episode_length=40)
-    ours = _make_task_env("door-close-v3", env_cfg, seed=7)
+    ours = make_task_env("door-close-v3", env_cfg, seed=7)
     theirs = gym.make("Meta-World/MT1", env_name="door-close-v3", seed=7, max_episode_steps=40,
                       reward_function_version="v2", terminate_on_success=False,
                       disable_env_checker=True)
@@ -115,7 +115,7 @@ def test_drawer_open_weights_reweight_the_two_v2_terms_of_its_reward():
     for weights in ((1.0, 1.0), (0.4, 1.6)):
         cfg = EnvConfig(tasks=("drawer-open-v3",), goals="fixed", episode_length=120,
                         drawer_open_weights=weights)
-        env = _make_task_env("drawer-open-v3", cfg, seed=3)
+        env = make_task_env("drawer-open-v3", cfg, seed=3)
         obs, _ = env.reset(seed=0)
         rows = []
         for _ in range(120):

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from paco.config import EnvConfig
-from paco.envs import _make_task_env, make_vector_env
+from paco.envs import make_task_env, make_vector_env
 from paco.evaluate import evaluate_planned, plan_episodes
 
 SETTINGS = {"hidden": (256, 256), "batch": 256, "lr": 3e-4, "buffer": 1_000_000,
@@ -59,7 +59,7 @@ def run_sb3(args: argparse.Namespace) -> list[dict]:
     from stable_baselines3.common.callbacks import BaseCallback
 
     torch.set_num_threads(1)
-    env = _make_task_env(args.task, env_config(args), args.seed)
+    env = make_task_env(args.task, env_config(args), args.seed)
     s = SETTINGS
     model = SAC("MlpPolicy", env, learning_rate=s["lr"], buffer_size=s["buffer"],
                 learning_starts=s["warmup"], batch_size=s["batch"], tau=s["tau"],

@@ -15,7 +15,7 @@ from metaworld.policies import SawyerDrawerOpenV3Policy
 
 import paco
 from paco.config import EnvConfig
-from paco.envs import _make_task_env
+from paco.envs import make_task_env
 
 TASK = "drawer-open-v3"
 
@@ -23,7 +23,7 @@ TASK = "drawer-open-v3"
 def episode(act, steps: int, seed: int) -> dict[str, np.ndarray]:
     """One fixed-goal episode of ``act(obs, t)``: per-step caging and opening terms, handle
     error and the hand's offset from the handle."""
-    env = _make_task_env(TASK, EnvConfig(tasks=(TASK,), goals="fixed", episode_length=steps), seed)
+    env = make_task_env(TASK, EnvConfig(tasks=(TASK,), goals="fixed", episode_length=steps), seed)
     obs, _ = env.reset(seed=0)
     rows = []
     for t in range(steps):
