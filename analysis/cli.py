@@ -89,6 +89,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "as for --checkpoint)")
     views.add_argument("--all", action="store_true",
                        help="every view its inputs allow; the others are skipped with a note")
+    views.add_argument("--report", nargs="?", const="", metavar="PAGE",
+                       help="rebuild the generated blocks of PAGE (default: results/README.md) "
+                            "from the committed records, in place; with --check, only compare "
+                            "them")
+    views.add_argument("--check", action="store_true",
+                       help="with --report: exit 2, naming each block that differs from its "
+                            "records, else 0; writes nothing")
     inputs = parser.add_argument_group("inputs and outputs")
     inputs.add_argument("--checkpoint", type=Path, action="append", default=[], metavar="PATH",
                         help="checkpoint file, run folder (its newest checkpoint) or shipped base "
@@ -139,6 +146,12 @@ def run(args: argparse.Namespace) -> int:
                         "--paper, --video or --all")
     if args.at_steps is not None and "tables" not in wanted:
         raise PacoError("--at-steps applies to --tables")
+    if args.report is not None:
+        from analysis import report
+
+        return report.run(Path(args.report) if args.report else None, check=args.check)
+    if args.check:
+        raise PacoError("--check applies to --report")
     if args.video_tasks is not None and "video" not in wanted:
         raise PacoError("--video-tasks applies to --video")
     if args.best and not wanted & {"pca", "heatmap", "video"}:
