@@ -1,8 +1,9 @@
 """The paper's own figures and tables, redrawn from its published numbers (``analysis/data``).
 
-Figure 8(b) is the PCA of Figure 7's matrix, Figure 7 is that matrix, Table 6 becomes learning
-curves, and Tables 4, 5, 6 (and the hyper-parameters of Tables 7 and 8) become Markdown and
-LaTeX. The numbers are the paper's, measured on Meta-World V2.
+Figure 8(b) is the PCA of Figure 7's matrix, Figure 7 is that matrix, Table 6 becomes its
+published points against env steps (markers with error bars, no lines between them), and
+Tables 4, 5, 6 (and the hyper-parameters of Tables 7 and 8) become Markdown and LaTeX. The
+numbers are the paper's, measured on Meta-World V2.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pandas as pd
+from matplotlib.ticker import NullLocator
+from matplotlib.transforms import ScaledTranslation
 
 from analysis import curves, heatmap, pca, style
 from analysis.loader import paper_composition, paper_hyperparameters, paper_results
@@ -61,18 +64,38 @@ def write_tables(out: Path) -> list[Path]:
     return [*paths, md, tex]
 
 
+TABLE6_NOTE = ("Only the published points are drawn: the paper gives no values between them. "
+               "Each method's points are nudged sideways so that their error bars stay apart.")
+"""The caption under the Table 6 figure."""
+
+
 def table6_curves(stem: Path) -> list[Path]:
-    """Table 6 as success against total env steps, one line per method, ± std bands."""
+    """Table 6 as success against total env steps: one marker per published value, with its
+    ± std as an error bar. No lines join the points, since the paper gives no values between
+    them (PaCo is published at 1M, 10M and 20M only)."""
     rows = paper_results()
     rows = rows[rows["table"] == 6]
-    fig, ax = style.new_figure(6.8, 4.4)
-    for i, method in enumerate(dict.fromkeys(rows["method"])):
+    methods = list(dict.fromkeys(rows["method"]))
+    fig, ax = style.new_figure(7.6, 4.4)
+    for i, method in enumerate(methods):
         mine = rows[rows["method"] == method].sort_values("total_env_steps")
-        curves.draw(ax, mine["total_env_steps"].to_numpy(dtype=float),
+        nudge = ScaledTranslation((i - (len(methods) - 1) / 2) * 0.035, 0, fig.dpi_scale_trans)
+        ax.errorbar(mine["total_env_steps"].to_numpy(dtype=float),
                     mine["success_mean"].to_numpy(dtype=float),
-                    mine["success_std"].to_numpy(dtype=float), method, i, band_alpha=0.1)
-    curves.finish(ax, "Table 6 (paper): MT10-rand, mean ± std over 10 seeds")
-    ax.legend(loc="lower right", frameon=False, ncol=2)
+                    yerr=mine["success_std"].to_numpy(dtype=float), label=method,
+                    color=style.OKABE_ITO[i % len(style.OKABE_ITO)],
+                    marker=style.MARKERS[i % len(style.MARKERS)], markersize=5, linestyle="none",
+                    elinewidth=1.0, capsize=2, transform=ax.transData + nudge)
+    steps = sorted(rows["total_env_steps"].dropna().unique().astype(float))
+    ax.set_xscale("log")  # 1M, 2M, 3M apart as well as 10M, 15M, 20M
+    ax.set_xlim(steps[0] / 1.25, steps[-1] * 1.25)  # room for the nudged points
+    ax.set_xticks(steps)
+    ax.xaxis.set_minor_locator(NullLocator())
+    curves.finish(ax, "Table 6 (paper): MT10-rand, mean ± std over 10 seeds", legend=False)
+    ax.set_xlabel("total env steps (log scale)")
+    ax.grid(False, axis="x")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    fig.supxlabel(TABLE6_NOTE, fontsize=8, color="0.35")
     return style.save(fig, stem)
 
 

@@ -11,6 +11,7 @@ import sys
 
 from paco.errors import PacoError
 from paco.provenance import source_commit
+from paco.train_command import plain_text
 
 # Each subcommand lives in its own module, which defines add_arguments(parser) (cheap, no
 # heavy imports) and run(args) -> int.
@@ -30,7 +31,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="paco", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="paco", description=plain_text(__doc__.splitlines()[0]))
     parser.add_argument("--version", action="version", version=f"paco {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, (module, help_text) in COMMANDS.items():

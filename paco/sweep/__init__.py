@@ -51,9 +51,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("the grid")
     g.add_argument("--recipe", choices=list(RECIPES),
                    help="the paper's benchmark, variants, seeds, steps and eval points for one "
-                        "table or figure")
+                        "table or figure, listed below (default: none; the grid is --seeds by "
+                        "--variant over the paco train options)")
     g.add_argument("--scale", type=float,
-                   help="multiply a recipe's steps and eval points, e.g. 0.01 on a laptop")
+                   help="multiply a recipe's steps and eval points by this, in (0, 1], e.g. "
+                        "0.01 on a laptop (default: 1, the recipe's full size)")
     g.add_argument("--seeds", help="seeds: ranges and lists, e.g. 0-9 or 0,3,5-7 (default: the "
                                    "recipe's, else the config's seed)")
     g.add_argument("--variant", help="comma-separated variants, e.g. paco,maskout,vanilla "
@@ -61,7 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--out", type=Path, metavar="DIR",
                    help="the sweep folder (default: a new one under checkpoints/)")
     g.add_argument("--resume", type=Path, metavar="SWEEP_DIR",
-                   help="continue a sweep: finished trials are kept, the others resume")
+                   help="continue a sweep: finished trials are kept, the others resume "
+                        "(default: start a new sweep)")
     e = parser.add_argument_group("where trials run")
     e.add_argument("--address", help="join a Ray cluster: auto, HOST:PORT or ray://HOST:PORT "
                                      "(default: start a local Ray on this machine's cores)")
