@@ -1,21 +1,24 @@
-"""The extension benchmark: ten new tasks for the shipped ``quick`` base, drawn before any run.
+"""The extension benchmark: new tasks for the shipped ``quick`` base, drawn before any run, and
+the ``cpu5`` sequence with three seeds per method.
 
 ``draw`` fixes the benchmark (``tasks.json``: the tasks, the rule and seed they were drawn
 with, the base, the budget and the exact commands); it refuses to replace a drawn set.
-``run`` trains what has no record yet, ``--jobs`` processes at a time: per task and seed, the
-default ``paco extend`` (``ext``), the same budget fine-tuning all of Φ (``ft``), and a
-from-scratch one-task SAC reference (``ref``) with the extension's SAC settings. A finished
-run's records (no checkpoint) are copied to ``runs/TASK/SIDE-sSEED/``; a run with records is
-skipped, so the benchmark continues across sessions and machines. Run from the repository
+``sequence`` writes ``cpu5.json``, the same for the cpu5 sequence. ``run --plan NAME`` trains
+what has no record yet, ``--jobs`` processes at a time. For the benchmark, per task and seed:
+the default ``paco extend`` (``ext``), the same budget fine-tuning all of Φ (``ft``), and a
+from-scratch one-task SAC reference (``ref``) with the extension's SAC settings. For cpu5, per
+seed: the whole sequence with each method, and per task and seed a reference. A finished run's
+records (no checkpoint) are copied to ``runs/`` (``cpu5/`` for the sequence); a run with
+records is skipped, so the study continues across sessions and machines. From the repository
 root::
 
     python results/benchmark/benchmark.py draw --seed 0
     nohup python results/benchmark/benchmark.py run --jobs 2 > checkpoints/benchmark.log &
 
-Each run is a normal run folder under ``checkpoints/benchmark/``; an interrupted reference is
-resumed (``paco train --resume``), an interrupted extension (one stage, saved only at its end)
-starts again. Runs call ``python -m paco.cli`` from the repository this script lies in, so a
-benchmark run from a clean worktree records that worktree's commit.
+Each run is a normal run folder under ``checkpoints/benchmark/``. An interrupted reference is
+resumed (``paco train --resume``), a sequence with a finished stage too (``paco extend
+--resume``); an extension with none starts again. Runs call ``python -m paco.cli`` from the
+repository this script lies in, so a study run from a clean worktree records its commit.
 """
 
 from __future__ import annotations
@@ -29,17 +32,39 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
-TASKS_FILE = HERE / "tasks.json"
+PLANS = {"benchmark": HERE / "tasks.json", "cpu5": HERE / "cpu5.json"}
 BASE = "quick"
 BASE_TASKS = ("reach-v3", "handle-press-v3", "window-close-v3")
 TUNING_TASKS = ("door-close-v3", "drawer-close-v3", "coffee-button-v3", "reach-wall-v3")
 """The four tasks `paco extend`'s default recipe was chosen on (results/growth)."""
-RECORDS = {"ext": ("config.json", "extension.json"), "ft": ("config.json", "extension.json"),
-           "ref": ("config.json", "metrics.csv")}
+CPU5 = ("drawer-close-v3", "door-close-v3", "coffee-button-v3", "reach-wall-v3", "window-open-v3")
+RECORDS = {"extend": ("config.json", "extension.json"), "train": ("config.json", "metrics.csv")}
+
+
+def commands(budget: dict, learn: list[str]) -> dict[str, list[str]]:
+    """The commands of a study: ``learn`` (what the new tasks are) learned by the default
+    ``paco extend`` and by fine-tuning, and the one-task reference, each on ``budget``."""
+    common = ["--seed", "{seed}", "--no-progress", "--no-tensorboard"]
+    extend = ["paco", "extend", "--checkpoint", BASE, *learn,
+              "--search-steps", str(budget["search_steps"]),
+              "--grow-steps", str(budget["grow_steps"]), "--eval-every", str(budget["eval_every"]),
+              "--eval-episodes", str(budget["eval_episodes"]), "--out", "{run}", *common]
+    return {
+        "ext": extend,
+        "ft": [*extend[:2], "--method", "finetune", *extend[2:]],
+        # the extension's SAC on the new task alone: the quick base's goals, episode
+        # length and target entropy, and its batch per task (384 / 3 tasks)
+        "ref": ["paco", "train", "--preset", "quick", "--tasks", "{task}", "--variant", "mtsac",
+                "--set", "agent.batch_size=128", "--goals", "random", "--episode-length", "150",
+                "--set", "agent.target_entropy=-4.0", "--steps", str(budget["steps"]),
+                "--eval-every", str(budget["eval_every"]),
+                "--eval-episodes", str(budget["eval_episodes"]), "--run-dir", "{run}", *common],
+    }
 
 
 def draw(seed: int, count: int) -> dict:
@@ -51,83 +76,104 @@ def draw(seed: int, count: int) -> dict:
     tasks = random.Random(seed).sample(candidates, count)
     budget = {"steps": 60_000, "search_steps": 20_000, "grow_steps": 40_000,
               "eval_every": 5_000, "eval_episodes": 10}
-    common = ["--seed", "{seed}", "--no-progress", "--no-tensorboard"]
-    extend = ["extend", "--checkpoint", BASE, "--new-task", "{task}",
-              "--search-steps", str(budget["search_steps"]),
-              "--grow-steps", str(budget["grow_steps"]), "--eval-every", str(budget["eval_every"]),
-              "--eval-episodes", str(budget["eval_episodes"]), "--out", "{run}", *common]
     return {
         "rule": "random.Random(seed).sample(sorted(MT50_V3 - base tasks - tuning tasks), count)",
         "seed": seed, "count": count, "tasks": tasks,
         "base": BASE, "base_tasks": list(BASE_TASKS), "tuning_tasks": list(TUNING_TASKS),
         "seeds": [0, 1, 2], "budget": budget,
-        "commands": {
-            "ext": ["paco", *extend],
-            "ft": ["paco", *extend[:1], "--method", "finetune", *extend[1:]],
-            # the extension's SAC on the new task alone: the quick base's goals, episode
-            # length and target entropy, and its batch per task (384 / 3 tasks)
-            "ref": ["paco", "train", "--preset", "quick", "--tasks", "{task}", "--variant", "mtsac",
-                    "--set", "agent.batch_size=128", "--goals", "random", "--episode-length", "150",
-                    "--set", "agent.target_entropy=-4.0", "--steps", str(budget["steps"]),
-                    "--eval-every", str(budget["eval_every"]),
-                    "--eval-episodes", str(budget["eval_episodes"]), "--run-dir", "{run}", *common],
-        },
+        "commands": commands(budget, ["--new-task", "{task}"]),
         "drawn": time.strftime("%Y-%m-%d"),
     }
 
 
-def command(bench: dict, side: str, task: str, seed: int, run: Path) -> list[str]:
-    fill = {"{task}": task, "{seed}": str(seed), "{run}": str(run)}
-    return [sys.executable, "-m", "paco.cli",
-            *(fill.get(a, a) for a in bench["commands"][side][1:])]
+def sequence() -> dict:
+    """The cpu5 sequence on the quick base: 100k env steps per stage, as results section 4."""
+    budget = {"steps": 100_000, "search_steps": 20_000, "grow_steps": 80_000,
+              "eval_every": 5_000, "eval_episodes": 10}
+    return {"sequence": "cpu5", "tasks": list(CPU5), "base": BASE, "seeds": [0, 1, 2],
+            "budget": budget, "commands": commands(budget, ["--sequence", "cpu5"])}
 
 
-def finished(side: str, run: Path, steps: int) -> bool:
-    if side != "ref":
-        return (run / "extension.json").exists()
-    metrics = run / "metrics.csv"
-    if not metrics.exists():
+@dataclass(frozen=True)
+class Job:
+    """One run of a study: its command's side, task (None for a whole sequence) and seed."""
+
+    side: str
+    task: str | None
+    seed: int
+    name: str
+    """Its folder's name, under checkpoints/benchmark/ and under the records."""
+
+    @property
+    def kind(self) -> str:
+        return "train" if self.side == "ref" else "extend"
+
+
+def plan(study: dict) -> list[Job]:
+    """Every run of a study; each seed's before the next seed's, so that a partial study is
+    balanced; the benchmark's fine-tuning runs last."""
+    seeds, tasks = study["seeds"], study["tasks"]
+    if "sequence" in study:
+        return [Job(side, None, seed, f"{side}-s{seed}") for seed in seeds for side in ("ext", "ft")] \
+            + [Job("ref", t, seed, f"ref-{t}-s{seed}") for seed in seeds for t in tasks]
+    first = [Job(side, t, seed, f"{t}/{side}-s{seed}") for seed in seeds for t in tasks
+             for side in ("ext", "ref")]
+    return first + [Job("ft", t, seed, f"{t}/ft-s{seed}") for seed in seeds for t in tasks]
+
+
+def stages_done(run: Path) -> tuple[int, int] | None:
+    """(finished stages, planned stages) of an extension run folder; None without a report."""
+    try:
+        report = json.loads((run / "extension.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return len(report["stages"]), len(report["new_tasks"])
+
+
+def finished(job: Job, run: Path, steps: int) -> bool:
+    if job.kind == "extend":
+        done = stages_done(run)
+        return done is not None and done[0] == done[1]
+    if not (run / "metrics.csv").exists():
         return False
-    with open(metrics, newline="") as f:
+    with open(run / "metrics.csv", newline="") as f:
         return any(int(float(r["env_steps"])) >= steps for r in csv.DictReader(f))
 
 
-def one_run(bench: dict, side: str, task: str, seed: int, a: argparse.Namespace) -> str:
+def command(study: dict, job: Job, run: Path) -> list[str]:
+    """What trains ``job`` from where its folder ``run`` stands."""
+    python = [sys.executable, "-m", "paco.cli"]
+    if job.kind == "train" and (ROOT / run / "config.json").exists():
+        return [*python, "train", "--resume", str(run), "--steps", str(study["budget"]["steps"]),
+                "--no-progress"]
+    if job.kind == "extend" and stages_done(ROOT / run):
+        return [*python, "extend", "--resume", str(run), "--no-progress", "--no-tensorboard"]
+    shutil.rmtree(ROOT / run, ignore_errors=True)  # an extension saves only at a stage's end
+    fill = {"{task}": job.task or "", "{seed}": str(job.seed), "{run}": str(run)}
+    return [*python, *(fill.get(a, a) for a in study["commands"][job.side][1:])]
+
+
+def one_run(study: dict, job: Job, records: Path, folder: Path) -> str:
     """Train one run unless its records exist; keep its records. Returns a status line."""
-    name = f"{side}-s{seed}"
-    kept = a.records / task / name
-    if all((kept / f).exists() for f in RECORDS[side]):
-        return f"{task} {name}: recorded"
-    run = Path("checkpoints") / "benchmark" / task / name
-    if not finished(side, ROOT / run, bench["budget"]["steps"]):
-        if side == "ref" and (ROOT / run / "config.json").exists():
-            cmd = [sys.executable, "-m", "paco.cli", "train", "--resume", str(run),
-                   "--steps", str(bench["budget"]["steps"]), "--no-progress"]
-        else:
-            shutil.rmtree(ROOT / run, ignore_errors=True)  # an extension saves only at its end
-            cmd = command(bench, side, task, seed, run)
-        log = ROOT / "checkpoints" / "benchmark" / "logs" / f"{task}-{name}.log"
+    kept = records / job.name
+    if all((kept / f).exists() for f in RECORDS[job.kind]):
+        return f"{job.name}: recorded"
+    run = folder / job.name
+    if not finished(job, ROOT / run, study["budget"]["steps"]):
+        cmd = command(study, job, run)
+        log = ROOT / folder / "logs" / f"{job.name.replace('/', '-')}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         start = time.time()
-        print(f"start {task} {name}: {' '.join(cmd[2:])}", flush=True)
-        with open(log, "w") as f:
+        print(f"start {job.name}: {' '.join(cmd[2:])}", flush=True)
+        with open(log, "a") as f:
             done = subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
         if done.returncode != 0:
-            return f"{task} {name}: FAILED ({done.returncode}, see {log.relative_to(ROOT)})"
-        print(f"done {task} {name} in {time.time() - start:.0f} s", flush=True)
+            return f"{job.name}: FAILED ({done.returncode}, see {log.relative_to(ROOT)})"
+        print(f"done {job.name} in {time.time() - start:.0f} s", flush=True)
     kept.mkdir(parents=True, exist_ok=True)
-    for f in RECORDS[side]:
+    for f in RECORDS[job.kind]:
         shutil.copy2(ROOT / run / f, kept / f)
-    return f"{task} {name}: recorded now"
-
-
-def plan(bench: dict, sides: list[str]) -> list[tuple[str, str, int]]:
-    """Every run, each seed's extension and reference runs before the next seed's, so that a
-    partial benchmark is balanced over tasks; fine-tuning last."""
-    order = [(s, t, seed) for seed in bench["seeds"] for t in bench["tasks"]
-             for s in ("ext", "ref") if s in sides]
-    return order + [("ft", t, seed) for seed in bench["seeds"] for t in bench["tasks"]
-                    if "ft" in sides]
+    return f"{job.name}: recorded now"
 
 
 def main() -> None:
@@ -136,23 +182,28 @@ def main() -> None:
     d = sub.add_parser("draw", help="fix the benchmark's tasks (tasks.json)")
     d.add_argument("--seed", type=int, required=True)
     d.add_argument("--count", type=int, default=10)
+    sub.add_parser("sequence", help="fix the cpu5 sequence study (cpu5.json)")
     r = sub.add_parser("run", help="train the runs that have no record yet")
+    r.add_argument("--plan", choices=sorted(PLANS), default="benchmark")
     r.add_argument("--jobs", type=int, default=2)
-    r.add_argument("--sides", default="ext,ref,ft")
-    r.add_argument("--records", type=Path, default=HERE / "runs",
-                   help="where finished runs' records go (default: runs/ beside this script)")
+    r.add_argument("--records", type=Path,
+                   help="where finished runs' records go (default: runs/ or cpu5/ beside this "
+                        "script)")
     a = p.parse_args()
-    if a.what == "draw":
-        if TASKS_FILE.exists():
-            sys.exit(f"{TASKS_FILE.relative_to(ROOT)} exists: a drawn benchmark is not redrawn; "
-                     "measure a new default on the next seed's draw in a new folder")
-        TASKS_FILE.write_text(json.dumps(draw(a.seed, a.count), indent=2) + "\n")
-        print(json.dumps(json.loads(TASKS_FILE.read_text())["tasks"]))
+    if a.what in ("draw", "sequence"):
+        file = PLANS["benchmark" if a.what == "draw" else "cpu5"]
+        if file.exists():
+            sys.exit(f"{file.relative_to(ROOT)} exists: a fixed study is not redrawn; measure a "
+                     "new default on the next seed's draw in a new folder")
+        study = draw(a.seed, a.count) if a.what == "draw" else sequence()
+        file.write_text(json.dumps(study, indent=2) + "\n")
+        print(json.dumps(study["tasks"]))
         return
-    bench = json.loads(TASKS_FILE.read_text())
-    runs = plan(bench, a.sides.split(","))
+    study = json.loads(PLANS[a.plan].read_text())
+    records = a.records or HERE / ("runs" if a.plan == "benchmark" else "cpu5")
+    folder = Path("checkpoints") / "benchmark" / ("" if a.plan == "benchmark" else "cpu5")
     with ThreadPoolExecutor(a.jobs) as pool:
-        for line in pool.map(lambda job: one_run(bench, *job, a), runs):
+        for line in pool.map(lambda job: one_run(study, job, records, folder), plan(study)):
             print(line, flush=True)
 
 
