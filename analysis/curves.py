@@ -22,8 +22,8 @@ from matplotlib.ticker import FuncFormatter
 from analysis import style
 from analysis.loader import Run, Setting, group_runs
 from analysis.tables import method_rows
-from paco.checkpoint import METRICS_FILE
 from paco.envs import short_name
+from paco.run_folder import METRICS_FILE
 
 PER_TASK_LIMIT = 10
 """Per-task curves are drawn for settings of at most this many tasks (MT10, not MT50: 50

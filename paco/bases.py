@@ -1,5 +1,10 @@
-"""The trained bases shipped with paco in ``checkpoints/NAME/``: making one from a run, and
-checking what the repository holds.
+"""The trained bases shipped with paco in ``checkpoints/NAME/``: finding them (by name, and as
+what a command uses when the user has no run of their own), keeping user runs out of them,
+making one from a run, and checking what the repository holds.
+
+They live in the repository's ``checkpoints/``; a wheel carries them as the package data
+``paco/shipped/NAME/`` (pyproject.toml maps that package to ``checkpoints/``), and
+`SHIPPED_ROOT` is that copy in a non-editable install, the repository's folder otherwise.
 
 A shipped base is a run folder cut down to what the commands need: ``config.json``,
 ``metrics.csv``, one checkpoint without its replay buffer (the agent's weights, W, α, the
@@ -30,18 +35,128 @@ from pathlib import Path
 from typing import Any
 
 from paco.checkpoint import (
-    MANIFEST_FILE,
-    SHIPPED_ROOT,
+    SUFFIX,
     atomic_write_bytes,
-    atomic_write_json,
+    checkpoint_file,
     newest_valid_checkpoint,
+    read_checkpoint,
     run_checkpoints,
     save_step_checkpoint,
-    shipped_base,
-    shipped_bases,
 )
 from paco.config import EVAL_SEED
 from paco.errors import PacoError
+from paco.helptext import plain_text
+from paco.run_folder import DEFAULT_ROOT, atomic_write_json, copy_run_files, read_run_config
+
+_PACKAGED = Path(__file__).resolve().parent / "shipped"
+"""The bases a wheel carries (absent from the repository, whose own copy is `_REPOSITORY`)."""
+_REPOSITORY = Path(__file__).resolve().parents[1] / "checkpoints"
+SHIPPED_ROOT = _PACKAGED if _PACKAGED.is_dir() else _REPOSITORY
+"""Where the bases shipped with paco live: ``NAME/`` each, a run folder with a `MANIFEST_FILE`."""
+MANIFEST_FILE = "manifest.json"
+"""In a shipped base's folder: what made it and how it scores."""
+DEFAULT_BASE = "transfer"
+"""The shipped base the commands use when the user has no run of their own."""
+
+# finding them
+
+def shipped_base(name: str) -> Path | None:
+    """The folder of the shipped base called ``name``, or None if paco ships none by that name."""
+    folder = SHIPPED_ROOT / name
+    plain = name and "/" not in name and name not in (".", "..")
+    return folder if plain and (folder / MANIFEST_FILE).is_file() else None
+
+
+def named(path: str | Path) -> Path:
+    """``path``, or the shipped base it names when no such file or folder exists here."""
+    path = Path(path)
+    if path.exists():
+        return path
+    return shipped_base(str(path)) or path
+
+
+def shipped_bases() -> list[str]:
+    """The names of the bases shipped with paco."""
+    return sorted(p.parent.name for p in SHIPPED_ROOT.glob(f"*/{MANIFEST_FILE}"))
+
+
+def is_shipped(run_dir: Path) -> bool:
+    """Whether a run folder is one of paco's shipped bases (it has a manifest)."""
+    return (Path(run_dir) / MANIFEST_FILE).is_file()
+
+
+def resolve_checkpoint(path: str | Path, best: bool = False) -> Path:
+    """A checkpoint file, or a run folder meaning its newest checkpoint (with ``best``, its
+    best one), or the short name of a shipped base (``transfer``). Every command and
+    ``paco.load`` resolve what they are given here."""
+    return checkpoint_file(named(path), best)
+
+
+def load_checkpoint(path: str | Path, best: bool = False) -> tuple[dict[str, Any], Path]:
+    """A verified checkpoint dict from what `resolve_checkpoint` takes, and its file."""
+    file = resolve_checkpoint(path, best)
+    return read_checkpoint(file), file
+
+
+def latest_run(root: Path = DEFAULT_ROOT) -> Path:
+    """The user's run folder under ``root`` whose newest checkpoint was written last (the
+    shipped bases are not the user's runs)."""
+    runs = {p.parent.parent for p in Path(root).glob(f"*/checkpoints/step_*{SUFFIX}")}
+    runs = {r for r in runs if not is_shipped(r)}
+    if not runs:
+        raise PacoError(f"no checkpoints under {root}/; train one with `paco train` or pass --checkpoint")
+    return max(runs, key=lambda r: run_checkpoints(r)[-1].stat().st_mtime)
+
+
+def default_checkpoint(root: Path = DEFAULT_ROOT) -> Path:
+    """What a command uses when no ``--checkpoint`` is given: the user's newest run under
+    ``root`` (their own work comes first), else the shipped `DEFAULT_BASE`; one line on stderr
+    says which."""
+    try:
+        run = latest_run(root)
+    except PacoError:
+        base = shipped_base(DEFAULT_BASE)
+        if base is None:
+            raise
+        print(f"no run of your own under {root}/: using the shipped base {DEFAULT_BASE!r} "
+              f"({base}; see checkpoints/README.md)", file=sys.stderr, flush=True)
+        return base
+    print(f"using your newest run, {run} (name --checkpoint {DEFAULT_BASE} for the shipped base)",
+          file=sys.stderr, flush=True)
+    return run
+
+
+# keeping user runs out of them
+
+def base_holding(path: Path) -> Path | None:
+    """The shipped base whose folder ``path`` is or lies in, or None."""
+    where = Path(path).resolve()
+    for name in shipped_bases():
+        folder = (SHIPPED_ROOT / name).resolve()
+        if where == folder or folder in where.parents:
+            return folder
+    return None
+
+
+def refuse_shipped(path: Path, option: str) -> None:
+    """A one-line error if a run would write ``path`` inside a shipped base's folder."""
+    base = base_holding(path)
+    if base is not None:
+        raise PacoError(f"{option} {path} is inside {base}, a base shipped with paco, which no "
+                        f"run writes into; pick a folder of your own (e.g. checkpoints/NAME)")
+
+
+# making and checking them
+
+def _refuse_package(root: Path, command: str) -> None:
+    """A one-line error if ``command`` would write under ``root`` inside an installed package:
+    its bases are a read-only copy; the repository's are the ones to change."""
+    where = Path(root).resolve()
+    if where == _PACKAGED or _PACKAGED in where.parents:
+        raise PacoError(f"python -m paco.bases {command} changes the bases in a clone of paco's "
+                        f"repository, and this paco is an installed package ({_PACKAGED} holds "
+                        "a read-only copy of them); run it in a clone")
+
 
 SHIP_EPISODES = 50
 """Episodes per task of a shipped base's success table: all 50 goals of each task once."""
@@ -66,8 +181,6 @@ def _cut_down(run_dir: Path, staging: Path) -> tuple[dict[str, Any], dict[str, A
     """``run_dir``'s newest valid checkpoint without its buffer, config.json and metrics up to
     it, written into a fresh ``staging``; returns the checkpoint, the config record and the
     checkpoint file."""
-    from paco.run_folder import copy_run_files
-
     ckpt = newest_valid_checkpoint(run_dir)
     if ckpt is None:
         raise PacoError(f"{run_dir} has no valid checkpoint")
@@ -91,7 +204,11 @@ def park(run_dir: Path, name: str | None = None) -> Path:
     ``checkpoints/in-progress/NAME`` (NAME: the run folder's name), replacing an older copy only
     once the new one is complete. ``paco train --resume checkpoints/in-progress/NAME --run-dir
     checkpoints/NAME`` continues it."""
+    _refuse_package(IN_PROGRESS_ROOT, "park")
     run_dir = Path(run_dir)
+    if is_shipped(run_dir):
+        raise PacoError(f"{run_dir} is a base shipped with paco, not an unfinished run; park the "
+                        "run folder that continues it")
     name = name or run_dir.resolve().name
     if not name.replace("-", "").replace("_", "").isalnum():
         raise PacoError(f"a parked run's name is letters, digits, - and _, not {name!r}")
@@ -111,10 +228,10 @@ def ship(run_dir: Path, name: str, command: str, description: str,
     any, is replaced only once the new one is complete."""
     from paco.policy import evaluate_policy, load
 
+    _refuse_package(SHIPPED_ROOT, "ship")
     if not name.replace("-", "").isalnum():
         raise PacoError(f"a base's name is letters, digits and dashes, not {name!r}")
     from paco.evaluate import distinct_episodes
-    from paco.run_folder import read_run_config
 
     saved = read_run_config(Path(run_dir))
     noise = saved.eval_init_noise if init_noise is None else init_noise
@@ -202,7 +319,9 @@ TABLE_START, TABLE_END = "<!-- bases table: python -m paco.bases table -->", "<!
 
 def write_readme_table(readme: Path | None = None) -> Path:
     """Put `readme_table` between its markers in checkpoints/README.md."""
-    readme = readme or SHIPPED_ROOT / "README.md"
+    if readme is None:
+        _refuse_package(SHIPPED_ROOT, "table")
+        readme = SHIPPED_ROOT / "README.md"
     text = readme.read_text()
     head, _, rest = text.partition(TABLE_START)
     _, _, tail = rest.partition(TABLE_END)
@@ -212,22 +331,34 @@ def write_readme_table(readme: Path | None = None) -> Path:
     return readme
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m paco.bases", description=__doc__.split("\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    """``python -m paco.bases``'s parser: ship, park, verify and table."""
+    parser = argparse.ArgumentParser(prog="python -m paco.bases",
+                                     description=plain_text(__doc__.split("\n\n")[0]))
     sub = parser.add_subparsers(dest="what", required=True)
     s = sub.add_parser("ship", help="make or replace a shipped base from a run folder")
-    s.add_argument("run_dir", type=Path)
-    s.add_argument("--name", required=True)
+    s.add_argument("run_dir", type=Path, help="the run folder whose newest checkpoint to ship")
+    s.add_argument("--name", required=True,
+                   help="the base's name, letters, digits and dashes: it goes to checkpoints/NAME/")
     s.add_argument("--command", required=True, help="the command(s) that trained the run")
-    s.add_argument("--description", required=True)
-    s.add_argument("--episodes", type=int, default=SHIP_EPISODES)
-    s.add_argument("--init-noise", type=float)
+    s.add_argument("--description", required=True,
+                   help="what the base is, for the manifest and checkpoints/README.md's table")
+    s.add_argument("--episodes", type=int, default=SHIP_EPISODES,
+                   help=f"episodes per task of the manifest's success table (default: "
+                        f"{SHIP_EPISODES}, each goal once)")
+    s.add_argument("--init-noise", type=float, metavar="METRES",
+                   help="offset of the hand's start in those episodes, as paco eval --init-noise "
+                        "(default: the run's eval_init_noise; a fixed-goal run at 0 needs one)")
     s = sub.add_parser("park", help="keep an unfinished run in checkpoints/in-progress/")
-    s.add_argument("run_dir", type=Path)
+    s.add_argument("run_dir", type=Path, help="the unfinished run folder to keep")
     s.add_argument("--name", help="the parked folder's name (default: the run folder's)")
     sub.add_parser("verify", help="check every shipped base's file against its manifest")
     sub.add_parser("table", help="write the shipped bases' table into checkpoints/README.md")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         if args.what == "ship":
             dest = ship(args.run_dir, args.name, args.command, args.description, args.episodes,

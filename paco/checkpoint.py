@@ -1,6 +1,6 @@
-"""A run's checkpoints, in one place: the file format, their names in a run folder, what a
-checkpoint holds, which one a command uses, saving (with the best so far), resuming, and
-rebuilding the agent from one.
+"""A run's checkpoints: the file format, their names in a run folder, what a checkpoint
+holds, which file a path means, saving (with the best so far), resuming, and rebuilding the
+agent from one.
 
 A checkpoint file is a magic line, the SHA-256 of the payload, and a ``torch.save`` payload of
 tensors and plain Python values. Loading checks the magic and the hash, then unpickles with
@@ -9,7 +9,8 @@ in the same folder and is renamed into place, so a crash never leaves a half-wri
 
 In a run folder, ``checkpoints/step_<env steps>.ckpt`` are the newest `KEEP_CHECKPOINTS` step
 checkpoints and ``checkpoints/best.ckpt`` the one with the best evaluation so far. The rest of
-the folder (config.json, metrics.csv) is `paco.run_folder`'s.
+the folder (config.json, metrics.csv) is `paco.run_folder`'s, and the bases shipped with paco
+(and their short names) are `paco.bases`'.
 """
 
 from __future__ import annotations
@@ -17,10 +18,8 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
-import json
 import os
 import pickle
-import random
 import re
 import sys
 import tempfile
@@ -35,21 +34,10 @@ from paco.config import TrainConfig, from_dict, to_dict
 from paco.envs import ACTION_DIM, ALL_TASKS, OBS_DIM
 from paco.errors import PacoError
 from paco.provenance import versions
+from paco.rng import rng_state
 
 MAGIC = b"PACO-CHECKPOINT v1\n"
 SUFFIX = ".ckpt"
-DEFAULT_ROOT = Path("checkpoints")
-CONFIG_FILE = "config.json"
-METRICS_FILE = "metrics.csv"
-EXTENSION_FILE = "extension.json"
-"""The report `paco extend` writes in its run folder."""
-MANIFEST_FILE = "manifest.json"
-"""In a shipped base's folder: what made it and how it scores (see `paco.bases`)."""
-SHIPPED_ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
-"""Where the trained bases shipped with paco live: ``checkpoints/NAME/`` of paco's source tree,
-each a run folder with a `MANIFEST_FILE`."""
-DEFAULT_BASE = "transfer"
-"""The shipped base the commands use when the user has no run of their own."""
 CHECKPOINT_DIR = "checkpoints"
 """The folder of a run folder that holds its checkpoints."""
 BEST_CHECKPOINT = "best.ckpt"
@@ -82,10 +70,6 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
@@ -187,38 +171,7 @@ def best_checkpoint(run_dir: Path) -> Path:
     return checkpoint_dir(run_dir) / BEST_CHECKPOINT
 
 
-# what a checkpoint holds, and the random streams it carries
-
-def seed_everything(seed: int) -> np.random.Generator:
-    """Seed Python's and torch's streams, and return the run's NumPy generator: the streams
-    a checkpoint saves (`rng_state`) and a resume restores."""
-    random.seed(seed)
-    torch.manual_seed(seed)
-    return np.random.default_rng(seed)
-
-
-def rng_state(np_rng: np.random.Generator) -> dict[str, Any]:
-    """Every random stream a resume must continue: torch's (the CUDA ones too, which draw the
-    batches and the update's noise on a GPU), NumPy's run generator and Python's."""
-    state = {
-        "torch": torch.get_rng_state(),
-        "numpy": json.dumps(np_rng.bit_generator.state),
-        "python": json.dumps(random.getstate()),
-    }
-    if torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def restore_rng(state: dict[str, Any], np_rng: np.random.Generator) -> None:
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():  # a GPU run resumed on a GPU
-        for device, cuda_state in enumerate(state["cuda"][: torch.cuda.device_count()]):
-            torch.cuda.set_rng_state(cuda_state, device)
-    np_rng.bit_generator.state = json.loads(state["numpy"])
-    py = json.loads(state["python"])
-    random.setstate((py[0], tuple(py[1]), py[2]))
-
+# what a checkpoint holds
 
 def checkpoint_payload(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], env_steps: int,
                        updates: int, np_rng: np.random.Generator) -> dict[str, Any]:
@@ -305,13 +258,12 @@ def selection_of(payload: dict[str, Any], path: Path) -> dict[str, Any] | None:
         raise BrokenCheckpointError(f"{path} holds a malformed best-checkpoint record") from None
 
 
-# which checkpoint a command uses
+# which file a path means
 
-def resolve_checkpoint(path: str | Path, best: bool = False) -> Path:
+def checkpoint_file(path: Path, best: bool = False) -> Path:
     """A checkpoint file, or a run folder meaning its newest checkpoint (with ``best``, its
-    best one), or the short name of a shipped base (``transfer``). Every command and
-    ``paco.load`` resolve what they are given here."""
-    path = named(path)
+    best one). `paco.bases.resolve_checkpoint` adds the shipped bases' short names."""
+    path = Path(path)
     if best:
         return _best_of(path)
     if path.is_dir():
@@ -343,75 +295,9 @@ def _best_of(run_dir: Path) -> Path:
 
 
 def _is_run(path: Path) -> bool:
-    return checkpoint_dir(path).is_dir() or (path / CONFIG_FILE).exists()
-
-
-def run_dir_of(file: Path) -> Path | None:
-    """The run folder a checkpoint file sits in (``RUN/checkpoints/*.ckpt`` beside
-    ``RUN/config.json``), or None for a file outside any run."""
-    file = Path(file)
-    run = file.parent.parent
-    return run if file.parent.name == CHECKPOINT_DIR and (run / CONFIG_FILE).exists() else None
-
-
-def load_checkpoint(path: str | Path, best: bool = False) -> tuple[dict[str, Any], Path]:
-    """A verified checkpoint dict from a file or a run folder (its newest checkpoint, or with
-    ``best`` its best one)."""
-    file = resolve_checkpoint(path, best)
-    return read_checkpoint(file), file
-
-
-def shipped_base(name: str) -> Path | None:
-    """The folder of the shipped base called ``name``, or None if paco ships none by that name."""
-    folder = SHIPPED_ROOT / name
-    plain = name and "/" not in name and name not in (".", "..")
-    return folder if plain and (folder / MANIFEST_FILE).is_file() else None
-
-
-def named(path: str | Path) -> Path:
-    """``path``, or the shipped base it names when no such file or folder exists here."""
-    path = Path(path)
-    if path.exists():
-        return path
-    return shipped_base(str(path)) or path
-
-
-def shipped_bases() -> list[str]:
-    """The names of the bases shipped with paco (none in an installed wheel)."""
-    return sorted(p.parent.name for p in SHIPPED_ROOT.glob(f"*/{MANIFEST_FILE}"))
-
-
-def is_shipped(run_dir: Path) -> bool:
-    """Whether a run folder is one of paco's shipped bases (it has a manifest)."""
-    return (Path(run_dir) / MANIFEST_FILE).is_file()
-
-
-def latest_run(root: Path = DEFAULT_ROOT) -> Path:
-    """The user's run folder under ``root`` whose newest checkpoint was written last (the
-    shipped bases are not the user's runs)."""
-    runs = {p.parent.parent for p in Path(root).glob(f"*/checkpoints/step_*{SUFFIX}")}
-    runs = {r for r in runs if not is_shipped(r)}
-    if not runs:
-        raise PacoError(f"no checkpoints under {root}/; train one with `paco train` or pass --checkpoint")
-    return max(runs, key=lambda r: run_checkpoints(r)[-1].stat().st_mtime)
-
-
-def default_checkpoint(root: Path = DEFAULT_ROOT) -> Path:
-    """What a command uses when no ``--checkpoint`` is given: the user's newest run under
-    ``root`` (their own work comes first), else the shipped `DEFAULT_BASE`; one line on stderr
-    says which."""
-    try:
-        run = latest_run(root)
-    except PacoError:
-        base = shipped_base(DEFAULT_BASE)
-        if base is None:
-            raise
-        print(f"no run of your own under {root}/: using the shipped base {DEFAULT_BASE!r} "
-              f"({base}; see checkpoints/README.md)", file=sys.stderr, flush=True)
-        return base
-    print(f"using your newest run, {run} (name --checkpoint {DEFAULT_BASE} for the shipped base)",
-          file=sys.stderr, flush=True)
-    return run
+    """Whether a folder is a run folder: every run folder has its ``checkpoints/`` from the
+    start (see `paco.run_folder.prepare_run_dir`)."""
+    return checkpoint_dir(path).is_dir()
 
 
 # resuming a run, or continuing it in another folder

@@ -10,8 +10,8 @@ import importlib
 import sys
 
 from paco.errors import PacoError
+from paco.helptext import plain_text
 from paco.provenance import source_commit
-from paco.train_command import plain_text
 
 # Each subcommand lives in its own module, which defines add_arguments(parser) (cheap, no
 # heavy imports) and run(args) -> int.

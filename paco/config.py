@@ -7,12 +7,9 @@ replace fields by their dotted names, with the value parsed to the field's type.
 
 from __future__ import annotations
 
-import ast
 import contextlib
 import dataclasses
-import inspect
 import math
-import textwrap
 import tomllib
 import types
 import typing
@@ -22,6 +19,7 @@ from typing import Any
 
 from paco.counts import count
 from paco.errors import PacoError
+from paco.helptext import attribute_docs
 from paco.migrate import CONFIG_FORMAT, migrate
 
 EXTREME_LOSSES = ("mask_reset", "mask", "off")
@@ -398,23 +396,13 @@ def field_docs() -> list[tuple[str, str, str, str]]:
         ("log.", LogConfig, LogConfig()),
     ):
         hints = typing.get_type_hints(cls)
-        docs = _attribute_docs(cls)
+        docs = attribute_docs(cls)
         for f in dataclasses.fields(cls):
             if dataclasses.is_dataclass(hints[f.name]):
                 continue
             rows.append((prefix + f.name, _type_name(hints[f.name]),
                          repr(getattr(default, f.name)), docs.get(f.name, "")))
     return rows
-
-
-def _attribute_docs(cls: type) -> dict[str, str]:
-    """The docstring written under each field of a dataclass, on one line."""
-    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
-    return {field.target.id: " ".join(doc.value.value.split())
-            for field, doc in zip(body, body[1:], strict=False)
-            if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
-            and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant)
-            and isinstance(doc.value.value, str)}
 
 
 def validate(config: TrainConfig) -> TrainConfig:

@@ -35,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from paco.checkpoint import default_checkpoint
+    from paco.bases import default_checkpoint
     from paco.config import EVAL_SEED, MAX_INIT_NOISE
     from paco.policy import evaluate_policy, load
 

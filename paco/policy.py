@@ -10,7 +10,8 @@ import numpy as np
 import torch
 
 from paco.agent import MultiTaskSAC
-from paco.checkpoint import agent_from_checkpoint, load_checkpoint, selection_of
+from paco.bases import load_checkpoint
+from paco.checkpoint import agent_from_checkpoint, selection_of
 from paco.config import EVAL_SEED, TrainConfig, from_dict
 from paco.envs import OBS_DIM, make_vector_env, resolve_task
 from paco.errors import PacoError

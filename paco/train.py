@@ -24,18 +24,15 @@ from tqdm import tqdm
 from paco.agent import MASKED_STREAK_WARNING, MultiTaskSAC
 from paco.buffer import TaskReplayBuffer
 from paco.checkpoint import (
-    METRICS_FILE,
     agent_from_checkpoint,
     checkpoint_payload,
     first_non_finite,
     is_new_best,
     newest_valid_checkpoint,
     read_best,
-    restore_rng,
     run_checkpoints,
     save_best,
     save_step_checkpoint,
-    seed_everything,
     to_cpu,
     weigh_resumed,
 )
@@ -56,7 +53,15 @@ from paco.figures import composition_image
 from paco.logger import RunLogger, check_wandb, run_logger
 from paco.nn import NETWORKS
 from paco.replay_loop import ReplayLoop
-from paco.run_folder import MetricsLog, prepare_run_dir, read_run_config, write_run_config
+from paco.rng import restore_rng, seed_everything
+from paco.run_folder import (
+    METRICS_FILE,
+    MetricsLog,
+    prepare_run_dir,
+    read_run_config,
+    write_run_config,
+    writing,
+)
 
 PHASES = ("act", "env", "store", "sample", "update", "log", "eval", "other")
 """The phases of the training loop that `PhaseClock` times (``log``: the training curves, each
@@ -141,18 +146,22 @@ def train(
     On resume, ``config`` may be None (use the run's saved config) or the saved config with
     a larger ``total_steps``, to train a finished run further, and other logging settings
     (``config.log``).
+
+    The run folder is locked while it is written (`paco.run_folder.writing`): another process
+    that would write it meanwhile is refused.
     """
     run_dir = Path(run_dir)
     config, saved = _run_config(config, run_dir, resume)
     tasks = list(task_list(config.env))
     device = resolve_device(config.device)  # before the run folder: a bad device leaves none
-    prepare_run_dir(run_dir, resume, overwrite)
-    ckpt = newest_valid_checkpoint(run_dir) if resume else None
-    if ckpt is not None and ckpt["env_steps"] >= config.total_steps:
-        return _finished_run(run_dir, config, saved, ckpt, tasks)
-    trainer = _Trainer(config, run_dir, tasks, device, progress=progress, fault=fault,
-                       timings=timings)
-    return trainer.run(ckpt, resume)
+    with writing(run_dir):  # one process at a time writes a run folder
+        prepare_run_dir(run_dir, resume, overwrite)
+        ckpt = newest_valid_checkpoint(run_dir) if resume else None
+        if ckpt is not None and ckpt["env_steps"] >= config.total_steps:
+            return _finished_run(run_dir, config, saved, ckpt, tasks)
+        trainer = _Trainer(config, run_dir, tasks, device, progress=progress, fault=fault,
+                           timings=timings)
+        return trainer.run(ckpt, resume)
 
 
 def _run_config(config: TrainConfig | None, run_dir: Path,

@@ -4,7 +4,7 @@ start or resume). Heavy imports wait until `run`."""
 from __future__ import annotations
 
 import argparse
-import re
+import contextlib
 import sys
 import textwrap
 import time
@@ -14,19 +14,9 @@ from typing import Any
 
 from paco.counts import count
 from paco.errors import PacoError
+from paco.helptext import plain_text
 
 DEFAULT_PRESET = "paper"
-
-_LITERAL = re.compile(r"``([^`]+?)``")
-_REFERENCE = re.compile(r"(?::[\w:]+:)?`([^`]+?)`")
-
-
-def plain_text(doc: str) -> str:
-    """``doc`` without its reStructuredText inline markup, for ``--help``: a ``literal``
-    becomes 'literal' and a `reference` (or :role:`reference`) its bare name, where a terminal
-    would otherwise show the backticks as typed."""
-    return _REFERENCE.sub(r"\1", _LITERAL.sub(r"'\1'", doc))
-
 
 def preset_default(key: str) -> str:
     """``(default: the preset's; paper: VALUE)`` for the dotted config ``key``."""
@@ -240,12 +230,14 @@ def resumed_config(args: argparse.Namespace, saved, fork: bool = False):
 
 
 def run(args: argparse.Namespace) -> int:
-    from paco.checkpoint import DEFAULT_ROOT, is_shipped, named
+    from paco.bases import is_shipped, named, refuse_shipped
     from paco.envs import task_list
     from paco.evaluate import format_table
-    from paco.run_folder import fork_run, read_run_config
+    from paco.run_folder import DEFAULT_ROOT, fork_run, read_run_config, writing
     from paco.train import train
 
+    if args.run_dir is not None:
+        refuse_shipped(args.run_dir, "--run-dir")
     if args.resume:
         source = named(args.resume)
         fork = args.run_dir is not None and args.run_dir.resolve() != source.resolve()
@@ -254,10 +246,9 @@ def run(args: argparse.Namespace) -> int:
                             f"change; continue it in a folder of your own: --resume "
                             f"{args.resume} --run-dir checkpoints/NAME")
         cfg = resumed_config(args, read_run_config(source), fork=fork)
-        run_dir = (fork_run(source, args.run_dir, overwrite=args.overwrite, config=cfg)
-                   if fork else source)
+        run_dir = args.run_dir if fork else source
     else:
-        cfg = train_config_from_args(args)
+        fork, cfg = False, train_config_from_args(args)
         run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset or DEFAULT_PRESET, cfg)
     tasks = list(task_list(cfg.env))
     fault = parse_fault(args.inject_fault, tasks)
@@ -265,8 +256,12 @@ def run(args: argparse.Namespace) -> int:
         note = cost_note(args.preset or DEFAULT_PRESET, cfg, len(tasks))
         if note:
             print(note, file=sys.stderr)
-    result = train(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,
-                   progress=not args.no_progress, fault=fault)
+    # a fork's copy and its training are written under one lock, so no other process comes between
+    with writing(run_dir) if fork else contextlib.nullcontext():
+        if fork:
+            fork_run(source, run_dir, overwrite=args.overwrite, config=cfg)
+        result = train(cfg, run_dir, resume=bool(args.resume), overwrite=args.overwrite,
+                       progress=not args.no_progress, fault=fault)
     if result.stopped_by_signal is not None:
         print(f"stopped at {result.env_steps} env steps; continue with "
               f"`paco train --resume {run_dir}`", file=sys.stderr)

@@ -4,6 +4,9 @@ training that outlives its machine: resuming from a checkpoint without its repla
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,11 +15,21 @@ import pytest
 import torch
 
 import paco
-import paco.checkpoint as checkpoint
-from paco.bases import SHIP_EPISODES, park, read_manifest, sha256, ship, verify
+from paco.bases import (
+    SHIP_EPISODES,
+    SHIPPED_ROOT,
+    base_holding,
+    default_checkpoint,
+    park,
+    read_manifest,
+    sha256,
+    ship,
+    shipped_bases,
+    verify,
+)
 from paco.bases import main as bases_main
 from paco.buffer import TaskReplayBuffer
-from paco.checkpoint import SHIPPED_ROOT, read_checkpoint, run_checkpoints, shipped_bases
+from paco.checkpoint import read_checkpoint, run_checkpoints
 from paco.cli import main
 from paco.config import preset
 from paco.train import _Projection, train
@@ -56,14 +69,14 @@ def test_the_shipped_bases_are_small():
 def test_commands_use_the_users_newest_run_else_the_shipped_base(tmp_path, monkeypatch, capsys,
                                                                 smoke_run):
     monkeypatch.chdir(tmp_path)  # a fresh clone's checkpoints/ holds no run of the user's
-    assert checkpoint.default_checkpoint() == SHIPPED_ROOT / "transfer"
+    assert default_checkpoint() == SHIPPED_ROOT / "transfer"
     assert "using the shipped base 'transfer'" in capsys.readouterr().err
     (tmp_path / "checkpoints").mkdir()
     run = Path("checkpoints") / "mine"
     (run / "checkpoints").mkdir(parents=True)
     (run / "checkpoints" / "step_000000000400.ckpt").write_bytes(
         run_checkpoints(smoke_run.run_dir)[-1].read_bytes())
-    assert checkpoint.default_checkpoint() == run
+    assert default_checkpoint() == run
     assert "using your newest run" in capsys.readouterr().err
 
 
@@ -113,7 +126,6 @@ def test_a_resume_with_the_buffer_updates_at_once(tmp_path, sample_sizes):
 
 def test_a_shipped_base_is_continued_in_a_folder_of_ones_own(tmp_path, monkeypatch, capsys,
                                                            smoke_run):
-    monkeypatch.setattr(checkpoint, "SHIPPED_ROOT", tmp_path / "shipped")
     monkeypatch.setattr("paco.bases.SHIPPED_ROOT", tmp_path / "shipped")
     base = ship(smoke_run.run_dir, "tiny", "paco train --preset smoke", "a test base", episodes=2)
     manifest = read_manifest(base)
@@ -257,3 +269,73 @@ def test_an_unfinished_run_is_parked_without_its_buffer_and_continues(tmp_path, 
                  "--no-progress"]) == 0
     assert "refilling" in capsys.readouterr().err
     assert read_checkpoint(run_checkpoints(mine)[-1])["env_steps"] == 500
+
+
+@pytest.fixture
+def bases_copy(tmp_path, monkeypatch):
+    """The shipped bases as paco ships them, copied where a check that fails cannot harm the
+    repository's; the working folder holds no run of the user's."""
+    root = tmp_path / "shipped"
+    for name in SHIPPED:
+        shutil.copytree(SHIPPED_ROOT / name, root / name)
+    monkeypatch.setattr("paco.bases.SHIPPED_ROOT", root)
+    monkeypatch.setattr("paco.bases.IN_PROGRESS_ROOT", root / "in-progress")
+    monkeypatch.chdir(tmp_path)
+    return root
+
+
+def contents(folder: Path) -> dict[Path, bytes | None]:
+    """Every path under ``folder`` with a file's bytes (None for a folder)."""
+    return {p: p.read_bytes() if p.is_file() else None for p in folder.rglob("*")}
+
+
+def test_no_user_run_writes_into_a_shipped_base(bases_copy, capsys, smoke_run):
+    """Training into a base (also with --overwrite, or a fork onto it), resuming one in place,
+    extending into one and parking one: each a one-line error, the bases as they were."""
+    quick, transfer = bases_copy / "quick", bases_copy / "transfer"
+    assert base_holding(quick / "checkpoints") == quick.resolve()
+    assert base_holding(bases_copy / "quick-more") is None  # a run of one's own beside them
+    before = contents(bases_copy)
+    attempts = [
+        (["train", "--preset", "smoke", "--run-dir", str(quick), "--overwrite"], "inside"),
+        (["train", "--preset", "smoke", "--run-dir", str(quick / "sub")], "inside"),
+        (["train", "--resume", str(smoke_run.run_dir), "--run-dir", str(transfer), "--overwrite"],
+         "inside"),
+        (["train", "--resume", "quick"], "which paco train does not change"),
+        (["extend", "--checkpoint", "transfer", "--new-task", "drawer-close-v3", "--out",
+          str(transfer / "mine")], "a base shipped with paco"),
+        (["extend", "--checkpoint", "quick", "--new-task", "drawer-close-v3", "--out",
+          str(transfer / "mine")], "a base shipped with paco"),
+    ]
+    for args, says in attempts:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err.strip()
+        assert says in err and "\n" not in err, (args, err)
+    assert bases_main(["park", str(quick)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is a base shipped with paco, not an unfinished run" in err and "\n" not in err
+    assert contents(bases_copy) == before
+
+
+def test_the_bases_of_an_installed_package_are_only_read(bases_copy, monkeypatch, capsys):
+    """Where a wheel put the bases, ship, park and table refuse in one line and write nothing
+    (tests/test_wheel.py parks in a real installed package)."""
+    monkeypatch.setattr("paco.bases._PACKAGED", bases_copy)
+    before = contents(bases_copy)
+    for args in (["park", "some-run"], ["table"],
+                 ["ship", "some-run", "--name", "quick", "--command", "c", "--description", "d"]):
+        assert bases_main(args) == 2, args
+        err = capsys.readouterr().err.strip()
+        assert f"installed package ({bases_copy} holds a read-only copy" in err and "\n" not in err
+    assert contents(bases_copy) == before
+
+
+def test_the_checkpoint_format_imports_nothing_above_it():
+    """The layers: paco.checkpoint (the format) under paco.run_folder under paco.bases."""
+    code = ("import sys, paco.checkpoint, paco.rng; "
+            "print([m for m in ('paco.run_folder', 'paco.bases') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    code = "import sys, paco.run_folder; print('paco.bases' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

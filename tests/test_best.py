@@ -19,15 +19,14 @@ import torch
 
 import paco
 from analysis.loader import load_checkpoints
+from paco.bases import latest_run, resolve_checkpoint
 from paco.checkpoint import (
     BEST_CHECKPOINT,
     best_checkpoint,
     checkpoint_name,
     is_new_best,
-    latest_run,
     read_best,
     read_checkpoint,
-    resolve_checkpoint,
     run_checkpoints,
     save_best,
 )

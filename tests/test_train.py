@@ -153,7 +153,7 @@ def test_rng_state_round_trips_every_stream():
     """A resume continues torch's, NumPy's and Python's streams (and CUDA's on a GPU)."""
     import random
 
-    from paco.checkpoint import restore_rng, rng_state
+    from paco.rng import restore_rng, rng_state
 
     np_rng = np.random.default_rng(3)
     if torch.cuda.is_available():

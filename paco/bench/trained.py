@@ -98,7 +98,8 @@ def bench_trained(args: argparse.Namespace, device: torch.device) -> dict[str, A
     import torch
 
     from paco.agent import MultiTaskSAC
-    from paco.checkpoint import agent_from_checkpoint, load_checkpoint
+    from paco.bases import load_checkpoint
+    from paco.checkpoint import agent_from_checkpoint
     from paco.envs import ACTION_DIM, OBS_DIM
     from paco.errors import PacoError
 

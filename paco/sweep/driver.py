@@ -15,9 +15,9 @@ from typing import IO, Any, Protocol
 
 from tqdm import tqdm
 
-from paco.checkpoint import atomic_write_json
 from paco.config import TrainConfig, variant_name
 from paco.errors import PacoError
+from paco.run_folder import atomic_write_json
 from paco.sweep.grid import Trial, grid, parse_seeds, parse_variants, plan
 from paco.sweep.runner import Job, last_metrics
 

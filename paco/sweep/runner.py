@@ -20,7 +20,7 @@ from typing import Any
 
 from paco.errors import PacoError
 
-# The names paco.checkpoint uses; not imported from there because it loads torch, and Ray
+# The names paco.run_folder uses; not imported from there because it loads torch, and Ray
 # workers only wait on a subprocess.
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
