@@ -65,7 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     views = parser.add_argument_group("views")
     views.add_argument("--pca", action="store_true",
                        help="2-D PCA of the tasks' compositional vectors (Figure 8); needs 3+ "
-                            "tasks; after paco extend grew Φ, also of the composed parameters")
+                            "tasks; after paco extend, its new tasks are marked apart from the "
+                            "base's, and if it grew Φ the composed parameters are drawn too")
     views.add_argument("--heatmap", action="store_true",
                        help="the compositional matrix W with its values (Figures 6 and 7)")
     views.add_argument("--tables", action="store_true",
@@ -80,15 +81,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "runs in --runs are drawn beside the stages of their task, as "
                             "from-scratch references (several of a task: their mean); two or "
                             "more reports (e.g. --method paco and finetune) are also drawn side "
-                            "by side in --out")
+                            "by side in --out (default: not drawn; --all draws the reports "
+                            "beside the checkpoints)")
     views.add_argument("--paper", action="store_true",
-                       help="the paper's Figures 7, 8(b), Table 6 as curves, Tables 4-8 as "
+                       help="the paper's Figures 7, 8(b), Table 6 as points, Tables 4-8 as "
                             "Markdown and LaTeX, from its published numbers")
     views.add_argument("--video", nargs="?", const=_NEWEST, metavar="CHECKPOINT",
                        help="one evaluation episode per task as MP4 or GIF (default checkpoint: "
                             "as for --checkpoint)")
-    views.add_argument("--all", action="store_true",
-                       help="every view its inputs allow; the others are skipped with a note")
     views.add_argument("--report", nargs="?", const="", metavar="PAGE",
                        help="rebuild the generated blocks of PAGE (default: results/README.md) "
                             "from the committed records, in place; with --check, only compare "
@@ -96,20 +96,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     views.add_argument("--check", action="store_true",
                        help="with --report: exit 2, naming each block that differs from its "
                             "records, else 0; writes nothing")
+    views.add_argument("--all", action="store_true",
+                       help="every view its inputs allow; the others are skipped with a note")
     inputs = parser.add_argument_group("inputs and outputs")
     inputs.add_argument("--checkpoint", type=Path, action="append", default=[], metavar="PATH",
                         help="checkpoint file, run folder (its newest checkpoint) or shipped base "
-                             "(transfer, quick); repeatable")
+                             "(transfer, quick); repeatable (default: your newest run under "
+                             "checkpoints/, else the shipped transfer base)")
     inputs.add_argument("--best", action="store_true",
                         help="checkpoint views draw each run folder's best checkpoint "
                              "(checkpoints/best.ckpt), not its newest")
     inputs.add_argument("--runs", type=Path, nargs="+", action="extend", default=[], metavar="DIR",
-                        help="run folders, or folders holding run folders (a sweep)")
-    inputs.add_argument("--out", type=Path, metavar="DIR", help="write everything here")
+                        help="run folders, or folders holding run folders (a sweep) (default: "
+                             "the run folders of the checkpoints)")
+    inputs.add_argument("--out", type=Path, metavar="DIR",
+                        help="write everything here (default: each view's folder, listed under "
+                             "'output folders' below)")
     options = parser.add_argument_group("options")
     options.add_argument("--at-steps", metavar="LIST",
                          help="also tabulate at these total env steps, e.g. 1e6,2e6: each run's "
-                              "nearest evaluation, if within eval_every/2")
+                              "nearest evaluation, if within eval_every/2 (default: none; the "
+                              "final and best evaluations only)")
     options.add_argument("--video-format", choices=["auto", "mp4", "gif"], default="auto",
                          help="auto: MP4 if imageio-ffmpeg is installed, else GIF (default: auto)")
     options.add_argument("--video-size", type=count, default=320, metavar="PX",
@@ -139,6 +146,12 @@ def _requested(args: argparse.Namespace) -> set[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Plan every requested view, check its inputs, then write it and print the paths."""
+    if args.report is not None:
+        from analysis import report
+
+        return report.run(Path(args.report) if args.report else None, check=args.check)
+    if args.check:
+        raise PacoError("--check applies to --report")
     explicit = _requested(args)
     wanted = set(VIEWS) if args.all else explicit
     if not wanted:
@@ -146,12 +159,6 @@ def run(args: argparse.Namespace) -> int:
                         "--paper, --video or --all")
     if args.at_steps is not None and "tables" not in wanted:
         raise PacoError("--at-steps applies to --tables")
-    if args.report is not None:
-        from analysis import report
-
-        return report.run(Path(args.report) if args.report else None, check=args.check)
-    if args.check:
-        raise PacoError("--check applies to --report")
     if args.video_tasks is not None and "video" not in wanted:
         raise PacoError("--video-tasks applies to --video")
     if args.best and not wanted & {"pca", "heatmap", "video"}:
@@ -307,7 +314,7 @@ class _Planner:
     def continual_jobs(self) -> list[_Job]:
         from analysis import continual
         from analysis.loader import find_extension, load_extension
-        from paco.checkpoint import EXTENSION_FILE
+        from paco.run_folder import EXTENSION_FILE
 
         if self.args.continual is not None:
             sources = [find_extension(path) for path in self.args.continual]

@@ -6,6 +6,7 @@ needs no new parsing and every bad input is reported the same way (one-line `Pac
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -17,20 +18,15 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from paco.checkpoint import (
-    CONFIG_FILE,
-    EXTENSION_FILE,
-    METRICS_FILE,
-    default_checkpoint,
-    resolve_checkpoint,
-    run_dir_of,
-)
+from continual.record import format_version
+from paco.bases import default_checkpoint, resolve_checkpoint
 from paco.config import TrainConfig, from_dict, variant_name
 from paco.envs import BENCHMARKS, short_name
 from paco.errors import PacoError
 from paco.nn import NETWORKS
 from paco.policy import Policy, load
 from paco.provenance import recorded_path
+from paco.run_folder import CONFIG_FILE, EXTENSION_FILE, METRICS_FILE, run_dir_of
 
 METHOD_NAMES = {
     "paco": "PaCo",
@@ -221,13 +217,24 @@ class Checkpoint:
     def variant(self) -> str:
         return variant_name(self.policy.config.agent)
 
+    @functools.cached_property
+    def extensions(self) -> list[Extension]:
+        """The ``paco extend`` reports behind the checkpoint (`extension_chain`), read once."""
+        return extension_chain(self.run_dir)
+
     @property
     def grown_groups(self) -> range:
         """The columns of W (groups of Φ) that ``paco extend`` added, found from the
         ``extension.json`` beside the checkpoint; empty for a trained run."""
         k = self.composition.shape[1]
-        trained = trained_groups(self.run_dir)
-        return range(k if trained is None else trained, k)
+        return range(self.extensions[-1].stages[0].num_groups_before if self.extensions else k, k)
+
+    @property
+    def new_tasks(self) -> list[str]:
+        """The tasks that ``paco extend`` learned (the stages of `extensions`), in W's row
+        order; empty for a trained run."""
+        added = {stage.task for ext in self.extensions for stage in ext.stages}
+        return [task for task in self.tasks if task in added]
 
     @property
     def name(self) -> str:
@@ -320,13 +327,15 @@ def find_extension(path: Path) -> Path:
 
 
 def load_extension(path: Path) -> Extension:
-    """Read an extension report; a missing key is an error that names it."""
+    """Read an extension report of a format `continual.record` reads (a newer one is refused):
+    only the keys the analyses use are needed, and a missing one is an error that names it."""
     file = find_extension(path)
     try:
         data = json.loads(file.read_text())
     except json.JSONDecodeError as e:
         raise PacoError(f"{file} is not valid JSON: {e}") from None
-    if not isinstance(data, dict) or not isinstance(data.get("stages"), list) or not data["stages"]:
+    format_version(data, str(file))
+    if not isinstance(data.get("stages"), list) or not data["stages"]:
         raise PacoError(f"{file} has no 'stages' list")
     stages = [_stage(file, i, s) for i, s in enumerate(data["stages"])]
     tasks, labels, success = _matrix(file, _need(file, data, "forgetting_matrix", "the report"))
@@ -348,17 +357,25 @@ def load_extension(path: Path) -> Extension:
 
 def trained_groups(run_dir: Path) -> int | None:
     """K of the trained run that the ``paco extend`` reports in ``run_dir`` grew from; None
-    for a run folder without a report.
+    for a run folder without a report."""
+    chain = extension_chain(run_dir)
+    return chain[-1].stages[0].num_groups_before if chain else None
+
+
+def extension_chain(run_dir: Path) -> list[Extension]:
+    """The ``paco extend`` reports behind ``run_dir``, its own first; empty for a run folder
+    without a report.
 
     Each report names its base checkpoint; when that is an extended run too (an extend of an
-    extend), its report is read as well, as long as the base is still where the report says.
+    extend), its report follows, as long as the base is still where the report says.
     """
-    k, seen = None, set()
+    chain: list[Extension] = []
+    seen: set[Path] = set()
     file = Path(run_dir) / EXTENSION_FILE
     while file.exists() and file.resolve() not in seen:
         seen.add(file.resolve())
         ext = load_extension(file)
-        k = ext.stages[0].num_groups_before
+        chain.append(ext)
         base = ext.base_checkpoint
         if base is None:
             break
@@ -367,7 +384,7 @@ def trained_groups(run_dir: Path) -> int | None:
                   "are not marked", file=sys.stderr)
             break
         file = (run_dir_of(base) or base.parent) / EXTENSION_FILE
-    return k
+    return chain
 
 
 def _need(file: Path, obj: Any, key: str, where: str) -> Any:

@@ -3,20 +3,24 @@
 Each task is one sample (its row w_τ of W), so tasks that the agent composes alike land close
 together. The coordinates are written as CSV beside the figure, for checking and re-plotting.
 
-After ``paco extend`` grew Φ, a new task's w is one-hot on a new group, which is itself Φ
-composed at some old point: W's rows are then in different bases, and the new task sits where
-its basis puts it, not where its policy is. Such tasks are marked, and a second panel
-projects every task's composed actor parameters θ_τ = Φ w_τ instead, one basis for all.
+After ``paco extend``, the tasks it learned are drawn apart from the base's (vermilion
+diamonds, blue circles), with a legend. When it grew Φ, a new task's w is one-hot on a new
+group, which is itself Φ composed at some old point: W's rows are then in different bases, and
+the new task sits where its basis puts it, not where its policy is. Such tasks are hollow, and
+a second panel projects every task's composed actor parameters θ_τ = Φ w_τ instead, one basis
+for all.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
 from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 from matplotlib.transforms import Bbox
 from sklearn.decomposition import PCA
 from torch import nn
@@ -72,49 +76,85 @@ def composed_actor(actor: nn.Module, composition: torch.Tensor) -> np.ndarray:
     return torch.cat(parts, dim=1).double().numpy()
 
 
+@dataclass(frozen=True)
+class TaskGroup:
+    """One kind of task in the scatter: how its points look and what the legend calls it."""
+
+    label: str
+    marker: str
+    colour: str
+    filled: bool
+    size: float
+
+
+BASE_GROUP = TaskGroup("base task (trained by paco train)", "o", style.OKABE_ITO[0], True, 40)
+NEW_GROUP = TaskGroup("new task (paco extend), w in the base's subspace", "D", style.OKABE_ITO[3],
+                      True, 50)
+GROWN_GROUP = TaskGroup("new task (paco extend), w on the groups it added", "D",
+                        style.OKABE_ITO[3], False, 50)
+
+
 def plot(tasks: list[str], composition: np.ndarray, stem: Path, title: str,
-         grown: np.ndarray | None = None, params: np.ndarray | None = None) -> list[Path]:
+         new: np.ndarray | None = None, grown: np.ndarray | None = None,
+         params: np.ndarray | None = None) -> list[Path]:
     """Write the labelled scatter (PNG, PDF) and its coordinates (CSV); return the paths.
 
-    With ``grown`` (per task: does its w use groups that ``paco extend`` added?) and
-    ``params`` (`composed_actor`), those tasks are marked, and a second panel projects the
-    composed parameters; the CSV gains the columns ``grown``, ``theta_pc1`` and ``theta_pc2``.
+    ``new`` (per task: did ``paco extend`` learn it?) marks those tasks apart from the base's,
+    with a legend; the CSV gains a ``group`` column (base or new). With ``grown`` (per task:
+    does its w use groups that ``paco extend`` added?) and ``params`` (`composed_actor`), a
+    second panel projects the composed parameters; the CSV gains the columns ``grown``,
+    ``theta_pc1`` and ``theta_pc2``.
     """
+    fig, table = figure(tasks, composition, title, new, grown, params)
+    csv = stem.with_name(stem.name + ".csv")
+    csv.parent.mkdir(parents=True, exist_ok=True)
+    table.to_csv(csv, index=False)
+    return [*style.save(fig, stem), csv]
+
+
+def figure(tasks: list[str], composition: np.ndarray, title: str,
+           new: np.ndarray | None = None, grown: np.ndarray | None = None,
+           params: np.ndarray | None = None) -> tuple[Figure, pd.DataFrame]:
+    """The figure `plot` saves, and the table of its coordinates."""
     names = [short_name(t) for t in tasks]
     panels = [(composition, "w_τ: rows of W")]
     if params is not None:
         panels.append((params, "θ_τ = Φ w_τ: composed actor parameters"))
     projected = [pca_coords(samples) for samples, _ in panels]
-    columns = {"task": names, "pc1": projected[0][0][:, 0], "pc2": projected[0][0][:, 1]}
+    columns: dict[str, object] = {"task": names, "pc1": projected[0][0][:, 0],
+                                  "pc2": projected[0][0][:, 1]}
+    is_new = np.zeros(len(tasks), bool) if new is None else np.asarray(new, bool)
+    is_grown = np.zeros(len(tasks), bool) if grown is None else np.asarray(grown, bool)
+    if new is not None:
+        columns["group"] = np.where(is_new, "new", "base")
     if params is not None:
         columns |= {"grown": grown, "theta_pc1": projected[1][0][:, 0],
                     "theta_pc2": projected[1][0][:, 1]}
-    csv = stem.with_name(stem.name + ".csv")
-    csv.parent.mkdir(parents=True, exist_ok=True)
-    pd.DataFrame(columns).to_csv(csv, index=False)
+    groups = [(BASE_GROUP, ~is_new), (NEW_GROUP, is_new & ~is_grown),
+              (GROWN_GROUP, is_new & is_grown)]
 
     size = float(np.clip(np.sqrt(len(tasks) / 12), 1.0, 2.0))  # room for MT50's 50 labels
     fig, axes = style.new_panels(len(panels), 6.0 * size, 4.8 * size)
-    marked = np.zeros(len(tasks), bool) if grown is None else np.asarray(grown, bool)
     for ax, (coords, ratio), (_, what) in zip(axes, projected, panels, strict=True):
-        ax.scatter(*coords[~marked].T, s=40, color=style.OKABE_ITO[0], zorder=3)
-        if marked.any():
-            ax.scatter(*coords[marked].T, s=60, marker="D", facecolors="none", linewidths=1.5,
-                       color=style.OKABE_ITO[3], zorder=3,
-                       label="w uses groups added by paco extend")
+        for group, members in groups:
+            if members.any():
+                ax.scatter(*coords[members].T, s=group.size, marker=group.marker,
+                           color=group.colour, facecolors=None if group.filled else "none",
+                           linewidths=1.5, zorder=3, label=group.label)
         ax.set_xlabel(f"PC1 ({100 * ratio[0]:.1f} % of variance)")
         ax.set_ylabel(f"PC2 ({100 * ratio[1]:.1f} % of variance)")
         ax.set_title(what if len(panels) > 1 else title)
         ax.grid(alpha=0.3)
         ax.margins(0.2)
         _place_labels(ax, coords, names)
-    if len(panels) > 1:
+    if is_new.any():
         axes[0].legend(loc="best", frameon=False, fontsize=8)
+    if len(panels) > 1:
         fig.suptitle(title)
-        fig.supxlabel("A marked task's w is in the basis of its new groups, so its place on the "
-                      "left says nothing about its policy; the right panel compares the "
-                      "policies themselves, in one basis.", fontsize=8, color="0.35")
-    return [*style.save(fig, stem), csv]
+        fig.supxlabel("A hollow diamond's w is in the basis of the groups paco extend added, so "
+                      "its place on the left says nothing about its policy; the right panel "
+                      "compares the policies themselves, in one basis.", fontsize=8, color="0.35")
+    return fig, pd.DataFrame(columns)
 
 
 def _place_labels(ax: Axes, coords: np.ndarray, names: list[str]) -> None:
@@ -159,12 +199,17 @@ def _overlap(a: Bbox, b: Bbox) -> float:
 
 
 def write(ck: Checkpoint, out: Path) -> list[Path]:
-    """Figure 8 for one checkpoint: ``pca_<checkpoint>.{png,pdf,csv}`` in ``out``; for a run
-    whose Φ ``paco extend`` grew, with the grown tasks marked and the θ panel beside it."""
+    """Figure 8 for one checkpoint: ``pca_<checkpoint>.{png,pdf,csv}`` in ``out``. For an
+    extended run, the tasks ``paco extend`` learned are marked apart from the base's; if it
+    grew Φ, the θ panel is drawn beside."""
     w = ck.composition
+    stem = out / f"pca_{ck.name}"
+    if not ck.extensions:
+        return plot(ck.tasks, w, stem, f"PCA of W: {ck.label}")
+    new = np.isin(ck.tasks, ck.new_tasks)
     grown_columns = list(ck.grown_groups)
     if not grown_columns:
-        return plot(ck.tasks, w, out / f"pca_{ck.name}", f"PCA of W: {ck.label}")
+        return plot(ck.tasks, w, stem, f"PCA of W: {ck.label}", new)
     grown = (w[:, grown_columns] != 0).any(axis=1)
     params = composed_actor(ck.policy.agent.actor, ck.policy.composition)
-    return plot(ck.tasks, w, out / f"pca_{ck.name}", f"PCA: {ck.label}", grown, params)
+    return plot(ck.tasks, w, stem, f"PCA: {ck.label}", new, grown, params)

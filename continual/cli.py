@@ -3,20 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import textwrap
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from continual.options import (
-    GROW_ALPHAS,
-    GROW_CRITICS,
-    GROW_INITS,
-    GROW_WS,
-    METHODS,
-    SEARCH_STARTS,
-    SEARCHES,
+    DEFAULT_RECIPE,
+    RECIPES,
     SEQUENCES,
+    SETTINGS,
     ExtendOptions,
+    choices,
+    option_help,
+    parse_sets,
     validate,
+    with_recipe,
 )
 from paco.counts import count
 from paco.errors import PacoError
@@ -24,7 +25,24 @@ from paco.errors import PacoError
 if TYPE_CHECKING:
     from continual.report import Curve
 
-_DEFAULTS = ExtendOptions()
+FIELD_FLAGS = {"method": str, "search": str, "search_steps": count, "threshold": float,
+               "grow_groups": count, "grow_steps": count, "eval_every": count,
+               "eval_episodes": count, "seed": count}
+"""The `ExtendOptions` fields that are flags of their own (--search-steps ...), and their
+parsers; their help is the field's docstring."""
+
+
+def _epilog() -> str:
+    """The recipes, one line each, and the settings --set extend.KEY takes."""
+    width = max(map(len, RECIPES))
+    recipes = "\n".join(f"  {name:<{width}}  {r.summary}" for name, r in RECIPES.items())
+    settings = "\n".join(
+        f"  extend.{key}={'|'.join(choices(key)) or 'N'}"
+        + "".join(f"\n      {line}" for line in textwrap.wrap(option_help(key), 82))
+        for key in SETTINGS)
+    return (f"recipes (--recipe NAME; default {DEFAULT_RECIPE}):\n{recipes}\n\n"
+            f"settings of a recipe, one by one (--set extend.KEY=VALUE, after --recipe):\n"
+            f"{settings}")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,8 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "new w with Φ frozen, and when no point reaches --threshold, adds --grow-groups new\n"
         "parameter groups that only the new task uses. The old tasks keep their groups and w,\n"
         "and the report checks that their actions did not change. The old checkpoint is only\n"
-        "read."
+        "read. --recipe picks how search and growth start."
     )
+    p.epilog = _epilog()
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--new-task", action="append", metavar="TASK",
                       help="a Meta-World task to learn (repeatable: learned in the given order)")
@@ -46,8 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                            "quick base")
     what.add_argument("--resume", type=Path, metavar="OUT",
                       help="continue an interrupted `paco extend` run folder: the tasks its "
-                           "report planned and did not finish, with its options, from its last "
-                           "finished stage")
+                           "report planned and did not finish, with its options (its recipe "
+                           "included), from its last finished stage")
     p.add_argument("--checkpoint", type=Path,
                    help="checkpoint file, run folder, or shipped base (transfer, quick); default: your "
                         "newest run under checkpoints/, else the shipped transfer base")
@@ -57,82 +76,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path,
                    help="new run folder for the extended checkpoint (default: a new folder "
                         "under checkpoints/); must not exist or be empty")
-    p.add_argument("--search", choices=SEARCHES, default=_DEFAULTS.search,
-                   help="subspace search: SAC on w_new only, or CMA-ES over w_new "
-                        f"(default: {_DEFAULTS.search})")
-    p.add_argument("--search-start", choices=SEARCH_STARTS, default=_DEFAULTS.search_start,
-                   help="the gradient search's critic and temperature: fresh (a new critic and "
-                        "init_alpha, as from scratch) or candidate (a trainable copy of the "
-                        "base's critic, composed at w_new, and the best candidate's temperature) "
-                        f"(default: {_DEFAULTS.search_start})")
-    p.add_argument("--search-steps", type=count, default=_DEFAULTS.search_steps,
-                   help=f"env steps per task for the search (default: {_DEFAULTS.search_steps})")
-    p.add_argument("--threshold", type=float, default=_DEFAULTS.threshold,
-                   help="success in [0, 1] that counts as solved in the subspace "
-                        f"(default: {_DEFAULTS.threshold})")
-    p.add_argument("--method", choices=METHODS, default=_DEFAULTS.method,
-                   help="paco (search the subspace, grow Φ if needed, the old tasks kept bit "
-                        "for bit) or finetune (the baseline: all of Φ and w_new train on each "
-                        "new task for the stage's budget, nothing protected) "
-                        f"(default: {_DEFAULTS.method})")
-    p.add_argument("--grow-groups", type=count, default=_DEFAULTS.grow_groups,
-                   help="new groups per layer when the search fails; 0 never grows "
-                        f"(default: {_DEFAULTS.grow_groups})")
-    p.add_argument("--grow-steps", type=count, default=_DEFAULTS.grow_steps,
-                   help=f"SAC env steps after growth (default: {_DEFAULTS.grow_steps})")
-    p.add_argument("--grow-init", choices=GROW_INITS, default=_DEFAULTS.grow_init,
-                   help="how the actor's new groups start: fresh (drawn as a new network's, as "
-                        "from scratch) or best (Φ at the best subspace point) "
-                        f"(default: {_DEFAULTS.grow_init})")
-    p.add_argument("--grow-alpha", choices=GROW_ALPHAS, default=_DEFAULTS.grow_alpha,
-                   help="the new task's temperature after growth: reset (init_alpha) or search "
-                        f"(where the search left it) (default: {_DEFAULTS.grow_alpha})")
-    p.add_argument("--grow-critic", choices=GROW_CRITICS, default=_DEFAULTS.grow_critic,
-                   help="how the critic's new groups start: search (the new task's critic as "
-                        "the search trained it), fresh (drawn anew, as from scratch) or shared "
-                        "(the base's critic composed at the best subspace point) "
-                        f"(default: {_DEFAULTS.grow_critic})")
-    p.add_argument("--grow-w", choices=GROW_WS, default=_DEFAULTS.grow_w,
-                   help="w_new after growth: one-hot (stays on the new groups, which alone learn, "
-                        "as from scratch) or learned (keeps learning and may mix in the frozen "
-                        f"old groups) (default: {_DEFAULTS.grow_w})")
-    p.add_argument("--search-patience", type=count, default=_DEFAULTS.search_patience,
-                   help="a gradient search whose best success (the candidates' included) has "
-                        "not risen for this many env steps gives up and leaves its unused steps "
-                        "to growth; 0 never gives up "
-                        f"(default: {_DEFAULTS.search_patience})")
-    p.add_argument("--eval-every", type=count, default=_DEFAULTS.eval_every,
-                   help=f"env steps between SAC evaluations (default: {_DEFAULTS.eval_every})")
-    p.add_argument("--eval-episodes", type=count,
-                   help="episodes per score and per success table (default: the checkpoint's)")
-    p.add_argument("--seed", type=count, default=_DEFAULTS.seed, help="seed of the extension")
+    p.add_argument("--recipe", metavar="NAME",
+                   help=f"how search and growth start, one of the recipes below (default: "
+                        f"{DEFAULT_RECIPE})")
+    p.add_argument("--set", action="append", default=[], metavar="extend.KEY=VALUE",
+                   help="override one setting of the recipe, e.g. --set extend.grow_w=learned "
+                        "(repeatable; the settings are listed below; default: none, the recipe's own)")
+    for name, parse in FIELD_FLAGS.items():
+        allowed = choices(name)
+        p.add_argument("--" + name.replace("_", "-"), type=parse, metavar="|".join(allowed) or None,
+                       help=option_help(name))
     p.add_argument("--reference", type=Path, action="append", default=[], metavar="RUN_DIR",
                    help="a from-scratch single-task `paco train` run of a new task, for forward "
-                        "transfer (repeatable, one per task)")
+                        "transfer (repeatable, one per task; default: none, so no forward transfer)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--no-tensorboard", action="store_true",
                    help="write no TensorBoard event files (OUT/tb/: the stages' curves)")
 
 
+def _options(args: argparse.Namespace) -> ExtendOptions:
+    """The options the command line describes: the recipe, its --set overrides, the flags."""
+    given = {name: getattr(args, name) for name in FIELD_FLAGS if getattr(args, name) is not None}
+    opts = ExtendOptions(**given, progress=not args.no_progress,
+                         tensorboard=not args.no_tensorboard)
+    return validate(with_recipe(opts, args.recipe or DEFAULT_RECIPE, parse_sets(args.set)))
+
+
 def run(args: argparse.Namespace) -> int:
     from continual.extend import default_out, extend, load_base, new_task_list
     from continual.report import format_report
-    from paco.checkpoint import DEFAULT_ROOT, default_checkpoint, resolve_checkpoint
+    from paco.bases import default_checkpoint, resolve_checkpoint
     from paco.config import MAX_GROUPS
+    from paco.run_folder import DEFAULT_ROOT
 
-    opts = validate(ExtendOptions(
-        method=args.method, search=args.search, search_start=args.search_start,
-        search_steps=args.search_steps, threshold=args.threshold,
-        grow_groups=args.grow_groups, grow_steps=args.grow_steps, grow_init=args.grow_init,
-        grow_alpha=args.grow_alpha, grow_critic=args.grow_critic,
-        grow_w=args.grow_w,
-        search_patience=args.search_patience,
-        eval_every=args.eval_every,
-        eval_episodes=args.eval_episodes, seed=args.seed, progress=not args.no_progress,
-        tensorboard=not args.no_tensorboard,
-    ))
     if args.resume is not None:
-        return _resume(args, opts)
+        return _resume(args)
+    opts = _options(args)
     file = resolve_checkpoint(args.checkpoint or default_checkpoint(), best=args.best)
     print(f"checkpoint: {file}", flush=True)
     base = load_base(file)
@@ -159,10 +138,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _resume(args: argparse.Namespace, given: ExtendOptions) -> int:
+def _resume(args: argparse.Namespace) -> int:
     """``--resume OUT``: the report's options and tasks; any other choice is an error."""
-    from dataclasses import fields
-
     from continual.extend import resume
     from continual.report import format_report
 
@@ -171,12 +148,12 @@ def _resume(args: argparse.Namespace, given: ExtendOptions) -> int:
             raise PacoError(f"--resume continues in OUT from its own checkpoint; leave out --{flag}")
     if args.best:
         raise PacoError("--resume continues from OUT's last finished stage; leave out --best")
-    for f in fields(ExtendOptions):
-        if f.name not in ("progress", "tensorboard") and getattr(given, f.name) != getattr(_DEFAULTS, f.name):
+    for name in ("recipe", "set", *FIELD_FLAGS):
+        if getattr(args, name) not in (None, []):
             raise PacoError(f"--resume keeps the options in {args.resume}/extension.json; leave "
-                            f"out --{f.name.replace('_', '-')}")
+                            f"out --{name.replace('_', '-')}")
     references, runs = _references(args.reference)
-    record = resume(args.resume, references, runs, given.progress, given.tensorboard)
+    record = resume(args.resume, references, runs, not args.no_progress, not args.no_tensorboard)
     print()
     print(format_report(record))
     return 0

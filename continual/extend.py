@@ -14,7 +14,6 @@ The old checkpoint is only read. The result is a new run folder that ``paco.load
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from dataclasses import asdict, dataclass, fields, replace
@@ -25,7 +24,23 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from continual.growth import refuse_unfreezable
 from continual.options import ExtendOptions, validate
+from continual.record import (
+    Best,
+    Candidate,
+    CurvePoint,
+    ExtensionRecord,
+    ForgettingMatrix,
+    GrowthRecord,
+    OldTasksCheck,
+    SearchRecord,
+    SequenceMetrics,
+    StageRecord,
+    StageTransfer,
+    TransferSummary,
+    read_record,
+)
 from continual.report import (
     Curve,
     forward_transfer,
@@ -35,20 +50,15 @@ from continual.report import (
 )
 from continual.sac import TaskLearner
 from continual.scoring import PointHook, Scorer
-from continual.stage import StageOutcome, learn_task
+from continual.search import SearchResult
+from continual.stage import GrowthResult, StageOutcome, learn_task
 from paco.agent import MultiTaskSAC
+from paco.bases import load_checkpoint, refuse_shipped
 from paco.checkpoint import (
-    CONFIG_FILE,
-    EXTENSION_FILE,
     agent_from_checkpoint,
-    atomic_write_json,
     checkpoint_dir,
     checkpoint_payload,
-    load_checkpoint,
-    restore_rng,
-    run_dir_of,
     save_step_checkpoint,
-    seed_everything,
 )
 from paco.config import EVAL_SEED, LogConfig, TrainConfig, from_dict, replay_capacity
 from paco.envs import make_vector_env, resolve_tasks, short_name
@@ -57,7 +67,8 @@ from paco.evaluate import distinct_episodes, evaluate_planned, plan_episodes
 from paco.logger import RunLogger, run_logger
 from paco.nn import NETWORKS
 from paco.provenance import portable_path, recorded_path
-from paco.run_folder import run_record
+from paco.rng import restore_rng, seed_everything
+from paco.run_folder import CONFIG_FILE, EXTENSION_FILE, atomic_write_json, run_dir_of, run_record, writing
 
 SCORE_SEED = 2_000_003
 """Offset of the reset seed of the scoring episodes (kept apart from the success tables')."""
@@ -88,7 +99,9 @@ def load_base(path: Path) -> Base:
         raise PacoError(f"{file} is a {config.agent.network} (mtsac) checkpoint, with no parameter "
                         "groups; paco extend needs a compositional one (variant paco, maskout or "
                         "vanilla)")
-    return Base(file, ckpt, config, agent_from_checkpoint(ckpt, file))
+    agent = agent_from_checkpoint(ckpt, file)
+    refuse_unfreezable(str(file), actor=agent.actor, critic=agent.critic)
+    return Base(file, ckpt, config, agent)
 
 
 def new_task_list(names: list[str], base: Base, sequence: str | None = None) -> list[str]:
@@ -119,6 +132,7 @@ def default_out(base: Base, tasks: list[str], seed: int, root: Path) -> Path:
 
 def prepare_out(out: Path, base: Base) -> None:
     """Create the output folder; refuse a non-empty one, or one inside the old run."""
+    refuse_shipped(out, "--out")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise PacoError(f"--out {out} already exists and is not empty; pick a new folder")
     run = run_dir_of(base.file)
@@ -185,26 +199,26 @@ def action_drift(old: MultiTaskSAC, new: MultiTaskSAC, probe: torch.Tensor) -> d
 
 
 def _old_tasks_check(old: MultiTaskSAC, new: MultiTaskSAC, tasks: list[str], before: np.ndarray,
-                     after: np.ndarray, probe: torch.Tensor) -> dict[str, Any]:
+                     after: np.ndarray, probe: torch.Tensor) -> OldTasksCheck:
     """The forgetting check of a stage: action drift per path, and success before and after."""
     drift = action_drift(old, new, probe)
-    return {
-        "success_before": dict(zip(tasks, map(float, before), strict=True)),
-        "success_after": dict(zip(tasks, map(float, after[: len(tasks)]), strict=True)),
-        "action_diff_by_path": drift,
-        "max_abs_action_diff": max(drift.values()),
-        "probe_observations": int(probe.shape[0] * probe.shape[1]),
-    }
+    return OldTasksCheck(
+        success_before=dict(zip(tasks, map(float, before), strict=True)),
+        success_after=dict(zip(tasks, map(float, after[: len(tasks)]), strict=True)),
+        action_diff_by_path=drift,
+        max_abs_action_diff=max(drift.values()),
+        probe_observations=int(probe.shape[0] * probe.shape[1]),
+    )
 
 
-def _transfer_summary(stages: list[dict[str, Any]]) -> dict[str, Any]:
+def _transfer_summary(stages: tuple[StageRecord, ...]) -> TransferSummary:
     """Forward transfer per task (None where no reference was given) and their mean."""
-    values = [s["forward_transfer"] for s in stages if s.get("forward_transfer") is not None]
-    return {"per_task": {s["task"]: s.get("forward_transfer") for s in stages},
-            "mean": float(np.mean(values)) if values else None}
+    per_task = {s.task: s.transfer.value if s.transfer else None for s in stages}
+    values = [v for v in per_task.values() if v is not None]
+    return TransferSummary(per_task, float(np.mean(values)) if values else None)
 
 
-def _transfer(task: str, curve: Curve, reference: Curve, budget: int) -> dict[str, Any]:
+def _transfer(task: str, curve: Curve, reference: Curve, budget: int) -> StageTransfer:
     """The stage's forward transfer against its reference, and the steps it spans; None,
     with a note, when the reference was not evaluated on the stage's grid."""
     try:
@@ -212,13 +226,8 @@ def _transfer(task: str, curve: Curve, reference: Curve, budget: int) -> dict[st
         value = forward_transfer(curve, reference, budget)
     except ValueError as e:
         print(f"note: {task}: no forward transfer: {e}", file=sys.stderr)
-        return {"forward_transfer": None, "forward_transfer_note": str(e)}
-    return {"forward_transfer": value, "forward_transfer_steps": int(span)}
-
-
-def _stage_curve(outcome: StageOutcome) -> Curve:
-    points = outcome.found.curve + (outcome.growth.curve if outcome.growth else [])
-    return [(p["steps"], p["success"]) for p in points]
+        return StageTransfer(None, note=str(e))
+    return StageTransfer(value, steps=int(span))
 
 
 def policy_floats(agent: MultiTaskSAC) -> int:
@@ -226,57 +235,64 @@ def policy_floats(agent: MultiTaskSAC) -> int:
     return sum(p.numel() for p in agent.actor.parameters()) + agent.composition.numel()
 
 
+def _phase_stats(stats: dict[str, Any]) -> dict[str, Any]:
+    """A phase's counters other than its updates (which the phase's record holds)."""
+    return {k: v for k, v in stats.items() if k != "updates"}
+
+
+def _search_record(found: SearchResult, strategy: str) -> SearchRecord:
+    return SearchRecord(
+        strategy=strategy, candidates=tuple(map(Candidate.from_json, found.candidates)),
+        curve=tuple(map(CurvePoint.from_json, found.curve)), steps=found.steps,
+        updates=found.updates, best=Best.from_json({**found.score.as_dict(), "w": found.w.tolist()}),
+        diverged_at=found.diverged_at, gave_up_at=found.gave_up_at, stats=_phase_stats(found.stats))
+
+
+def _growth_record(growth: GrowthResult, groups: int) -> GrowthRecord:
+    return GrowthRecord(
+        groups=groups, curve=tuple(map(CurvePoint.from_json, growth.curve)), steps=growth.steps,
+        updates=growth.updates, best=Best.from_json(growth.score.as_dict()),
+        diverged_at=growth.diverged_at, stats=_phase_stats(growth.stats))
+
+
+@dataclass(frozen=True)
+class _StageChecks:
+    """What a stage is measured by once it has learned: its task's success as ``paco eval``
+    measures it, the forgetting check, and the stage's timing."""
+
+    success: float
+    old_tasks: OldTasksCheck
+    eval_steps: int
+    started: float
+
+
 def _stage_record(task: str, outcome: StageOutcome, opts: ExtendOptions, episodes: int,
-                  k_before: int, eval_steps: int) -> dict[str, Any]:
-    found, growth = outcome.found, outcome.growth
-    record: dict[str, Any] = {
-        "task": task,
-        "decision": outcome.decision,
-        "threshold": opts.threshold,
-        "k_before": k_before,
-        "k_after": int(outcome.agent.composition.shape[1]),
-        "policy_floats": policy_floats(outcome.agent),
-        "search": {
-            "strategy": opts.search,
-            "candidates": found.candidates,
-            "curve": found.curve,
-            "steps": found.steps,
-            "updates": found.updates,
-            "best": {**found.score.as_dict(), "w": found.w.tolist()},
-            "diverged_at": found.diverged_at,
-            "gave_up_at": found.gave_up_at,
-            **found.stats,
-        },
-        "growth": None,
-        "episodes": episodes,
-        "steps": outcome.steps,
-        "updates": outcome.updates,
-        "eval_steps": eval_steps,
-    }
-    if growth is not None:
-        record["growth"] = {
-            "groups": record["k_after"] - k_before,
-            "curve": growth.curve,
-            "steps": growth.steps,
-            "updates": growth.updates,
-            "best": growth.score.as_dict(),
-            "diverged_at": growth.diverged_at,
-            **growth.stats,
-        }
-    return record
+                  k_before: int, distinct: int | None, checks: _StageChecks) -> StageRecord:
+    k_after = int(outcome.agent.composition.shape[1])
+    return StageRecord(
+        task=task, decision=outcome.decision, threshold=opts.threshold, k_before=k_before,
+        k_after=k_after, policy_floats=policy_floats(outcome.agent),
+        search=_search_record(outcome.found, opts.search),
+        growth=None if outcome.growth is None else _growth_record(outcome.growth, k_after - k_before),
+        episodes=episodes, steps=outcome.steps, updates=outcome.updates,
+        eval_steps=checks.eval_steps, success=checks.success, distinct_episodes=distinct,
+        old_tasks=checks.old_tasks, transfer=None,
+        wall_time_s=round(time.time() - checks.started, 1))
 
 
-def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig, base_file: Path,
-               record: dict[str, Any]) -> None:
+def _write_run(out: Path, payload: dict[str, Any], config: TrainConfig,
+               record: ExtensionRecord) -> ExtensionRecord:
     """Write the latest stage's checkpoint (replacing the previous one), config.json and
-    extension.json."""
+    extension.json; return the record, which now names the checkpoint."""
     path = save_step_checkpoint(out, payload, keep=1)
     atomic_write_json(out / CONFIG_FILE, run_record(config, list(config.env.tasks), "cpu") | {
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "extended_from": portable_path(base_file),
+        "extended_from": portable_path(Path(record.base_checkpoint)),
     })
-    record["checkpoint"] = portable_path(path)
-    atomic_write_json(out / EXTENSION_FILE, record | {"report": portable_path(out / EXTENSION_FILE)})
+    record = replace(record, checkpoint=portable_path(path))
+    atomic_write_json(out / EXTENSION_FILE,
+                      replace(record, report=portable_path(out / EXTENSION_FILE)).to_json())
+    return record
 
 
 def _log_success(logger: RunLogger, env_steps: int, tasks: list[str], success: np.ndarray,
@@ -333,7 +349,7 @@ def _learn_stage(agent: MultiTaskSAC, config: TrainConfig, tasks: list[str], tas
 
 def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
            references: dict[str, Curve] | None = None,
-           reference_runs: dict[str, Path] | None = None) -> dict[str, Any]:
+           reference_runs: dict[str, Path] | None = None) -> ExtensionRecord:
     """Learn ``new_tasks`` one after another and write the run folder ``out``.
 
     ``references`` are the new tasks' from-scratch curves, read from ``reference_runs``
@@ -344,48 +360,45 @@ def extend(base: Base, new_tasks: list[str], out: Path, opts: ExtendOptions,
     np_rng = seed_everything(opts.seed)
     episodes = opts.eval_episodes or base.config.eval_episodes
     success, probe = success_table(base.agent, base.config, base.tasks, episodes)
-    record: dict[str, Any] = {
-        "base_checkpoint": portable_path(base.file),
-        "base_tasks": base.tasks,
-        "base_policy_floats": policy_floats(base.agent),
-        "new_tasks": new_tasks,
-        "options": asdict(opts),
-        "references": {t: portable_path(r) for t, r in (reference_runs or {}).items()},
-        "eval_seed": EVAL_SEED,
-        "eval_distinct_episodes": distinct_episodes(episodes, base.config.env.goals,
-                                                    base.config.eval_init_noise),
-        "stages": [],
-        "forgetting_matrix": {"tasks": base.tasks + new_tasks, "stages": ["base"],
-                              "success": [[*map(float, success), *([None] * len(new_tasks))]]},
-        "report": str(out / EXTENSION_FILE),
-    }
-    with run_logger(out, LogConfig(tensorboard=opts.tensorboard)) as logger:
+    record = ExtensionRecord(
+        base_checkpoint=portable_path(base.file), base_tasks=tuple(base.tasks),
+        base_policy_floats=policy_floats(base.agent), new_tasks=tuple(new_tasks),
+        options=asdict(opts),
+        references={t: portable_path(r) for t, r in (reference_runs or {}).items()},
+        eval_seed=EVAL_SEED,
+        eval_distinct_episodes=distinct_episodes(episodes, base.config.env.goals,
+                                                 base.config.eval_init_noise),
+        stages=(),
+        forgetting_matrix=ForgettingMatrix(
+            tuple(base.tasks + new_tasks), ("base",),
+            ((*map(float, success), *([None] * len(new_tasks))),)),
+        metrics=None, forward_transfer=None, checkpoint=None, report=str(out / EXTENSION_FILE))
+    with writing(out), run_logger(out, LogConfig(tensorboard=opts.tensorboard)) as logger:
         _log_success(logger, int(base.ckpt["env_steps"]), base.tasks, success,
                      int(base.agent.composition.shape[1]))
         return _stages(base, record, opts, references or {}, logger, np_rng, (success, probe))
 
 
 def resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Path],
-           progress: bool, tensorboard: bool) -> dict[str, Any]:
+           progress: bool, tensorboard: bool) -> ExtensionRecord:
     """Continue the stages that ``out``'s report planned and did not finish, from the
     checkpoint of its last finished stage (its random streams included, so a resumed
     sequence learns as the uninterrupted one would have). The report's options are kept;
     ``reference_runs`` add to (or replace) the ones it recorded."""
+    with writing(out):  # before the report is read: another process may be adding stages
+        return _resume(out, references, reference_runs, progress, tensorboard)
+
+
+def _resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Path],
+            progress: bool, tensorboard: bool) -> ExtensionRecord:
+    """`resume`, once ``out`` is locked."""
     file = out / EXTENSION_FILE
-    try:
-        record = json.loads(file.read_text())
-        options = record["options"] | {"progress": progress, "tensorboard": tensorboard}
-        if unknown := sorted(set(options) - {f.name for f in fields(ExtendOptions)}):
-            raise PacoError(f"--resume {out}: its report was written by an older paco, with "
-                            f"options this one no longer has ({', '.join(unknown)}); start the "
-                            "remaining tasks with `paco extend --checkpoint` instead")
-        opts = validate(ExtendOptions(**options))
-        planned, done = list(record["new_tasks"]), [s["task"] for s in record["stages"]]
-    except FileNotFoundError:
+    if not file.exists():
         raise PacoError(f"--resume {out}: no {EXTENSION_FILE}; it is not a paco extend "
-                        "run folder") from None
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise PacoError(f"--resume {out}: {EXTENSION_FILE} is not a readable report ({e})") from None
+                        "run folder")
+    record = read_record(file)
+    opts = _recorded_options(out, record, progress, tensorboard)
+    planned, done = list(record.new_tasks), [s.task for s in record.stages]
     if planned[:len(done)] != done:
         raise PacoError(f"--resume {out}: its stages {done} are not the start of its planned "
                         f"tasks {planned}")
@@ -396,7 +409,7 @@ def resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Pa
         raise PacoError(f"--resume {out}: no stage finished, so nothing was saved to resume "
                         "from; start it again with a new --out")
     current = load_base(out)
-    recorded = {t: recorded_path(r) for t, r in record.get("references", {}).items()}
+    recorded = {t: recorded_path(r) for t, r in (record.references or {}).items()}
     for task, run in recorded.items():
         if task not in references and task in planned[len(done):]:
             if run.exists():
@@ -404,8 +417,9 @@ def resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Pa
             else:
                 print(f"note: the reference of {task}, {run}, is gone; no forward transfer "
                       "for it", file=sys.stderr)
-    record["references"] = {t: portable_path(r) for t, r in (recorded | reference_runs).items()}
-    record["report"] = str(out / EXTENSION_FILE)  # the folder may have moved since
+    record = replace(record, references={t: portable_path(r)
+                                         for t, r in (recorded | reference_runs).items()},
+                     report=str(out / EXTENSION_FILE))  # the folder may have moved since
     print(f"resuming {out}: {len(done)} of {len(planned)} stages done; next: "
           f"{planned[len(done)]}", flush=True)
     np_rng = np.random.default_rng()
@@ -417,24 +431,40 @@ def resume(out: Path, references: dict[str, Curve], reference_runs: dict[str, Pa
         return _stages(current, record, opts, references, logger, np_rng, (success, probe))
 
 
-def _stages(current: Base, record: dict[str, Any], opts: ExtendOptions,
+def _recorded_options(out: Path, record: ExtensionRecord, progress: bool,
+                      tensorboard: bool) -> ExtendOptions:
+    """The options ``record`` was made with (its recipe and settings included), with this
+    command's progress and TensorBoard choices; a report of an older paco whose options this
+    one lacks is refused."""
+    options = record.options | {"progress": progress, "tensorboard": tensorboard}
+    options.setdefault("recipe", None)  # a report from before recipes records the settings
+    if unknown := sorted(set(options) - {f.name for f in fields(ExtendOptions)}):
+        raise PacoError(f"--resume {out}: its report was written by an older paco, with "
+                        f"options this one no longer has ({', '.join(unknown)}); start the "
+                        "remaining tasks with `paco extend --checkpoint` instead")
+    try:
+        return validate(ExtendOptions(**options))
+    except PacoError as e:
+        raise PacoError(f"--resume {out}: its recorded options do not hold: {e}") from None
+
+
+def _stages(current: Base, record: ExtensionRecord, opts: ExtendOptions,
             references: dict[str, Curve], logger: RunLogger, np_rng: np.random.Generator,
-            table: tuple[np.ndarray, torch.Tensor]) -> dict[str, Any]:
+            table: tuple[np.ndarray, torch.Tensor]) -> ExtensionRecord:
     """Learn the record's new tasks that have no stage yet, starting from ``current`` (the
     base, or the last finished stage's checkpoint) and its success ``table``; write the run
     folder after each stage."""
-    out = Path(record["report"]).parent
-    planned = record["new_tasks"]
+    out = Path(record.report).parent
+    planned = list(record.new_tasks)
     agent, config, tasks = current.agent, current.config, current.tasks
     success, probe = table
-    base_tasks = len(record["base_tasks"])  # a stage's batch and buffer, as for the first one
+    base_tasks = len(record.base_tasks)  # a stage's batch and buffer, as for the first one
     episodes = opts.eval_episodes or config.eval_episodes
     batch = max(1, config.agent.batch_size // base_tasks)
     budget = opts.budget
     capacity = max(1, min(replay_capacity(config, base_tasks), budget))
     env_steps, updates = int(current.ckpt["env_steps"]), int(current.ckpt["updates"])
-    matrix_rows = record["forgetting_matrix"]["success"]
-    for i in range(len(record["stages"]), len(planned)):
+    for i in range(len(record.stages), len(planned)):
         task = planned[i]
         start = time.time()
         k_before = int(agent.composition.shape[1])
@@ -445,19 +475,15 @@ def _stages(current: Base, record: dict[str, Any], opts: ExtendOptions,
         new_config = replace(config, env=replace(config.env, tasks=tuple(tasks + [task])),
                              agent=outcome.agent.cfg)
         after, next_probe = success_table(outcome.agent, new_config, tasks + [task], episodes)
-        stage = _stage_record(task, outcome, opts, episodes, k_before, eval_steps)
-        stage["success"] = float(after[-1])
-        stage["distinct_episodes"] = record["eval_distinct_episodes"]
-        stage["old_tasks"] = _old_tasks_check(agent, outcome.agent, tasks, success, after, probe)
+        checks = _StageChecks(float(after[-1]),
+                              _old_tasks_check(agent, outcome.agent, tasks, success, after, probe),
+                              eval_steps, start)
+        stage = _stage_record(task, outcome, opts, episodes, k_before,
+                              record.eval_distinct_episodes, checks)
         if task in references and budget > 0:
-            stage.update(_transfer(task, _stage_curve(outcome), references[task], budget))
-        stage["wall_time_s"] = round(time.time() - start, 1)
-        record["stages"].append(stage)
-        matrix_rows.append([*map(float, after), *([None] * (len(planned) - i - 1))])
-        record["forgetting_matrix"]["stages"].append(task)
-        record["metrics"] = sequence_metrics(**record["forgetting_matrix"])
-        if references or record.get("forward_transfer"):
-            record["forward_transfer"] = _transfer_summary(record["stages"])
+            stage = replace(stage, transfer=_transfer(task, stage.curve, references[task], budget))
+        record = _with_stage(record, stage, (*map(float, after), *([None] * (len(planned) - i - 1))),
+                             bool(references))
 
         env_steps, updates = env_steps + outcome.steps, updates + outcome.updates
         agent, config, tasks, success, probe = (outcome.agent, new_config, tasks + [task],
@@ -465,5 +491,18 @@ def _stages(current: Base, record: dict[str, Any], opts: ExtendOptions,
         _log_success(logger, env_steps, tasks, success, int(agent.composition.shape[1]))
         payload = checkpoint_payload(agent, config, list(config.env.tasks), env_steps, updates,
                                      np_rng)
-        _write_run(out, payload, config, Path(record["base_checkpoint"]), record)
+        record = _write_run(out, payload, config, record)
     return record
+
+
+def _with_stage(record: ExtensionRecord, stage: StageRecord, row: tuple[float | None, ...],
+                has_references: bool) -> ExtensionRecord:
+    """``record`` with a finished stage, its row of the forgetting matrix, the sequence's
+    metrics, and (with references, or where the record had it) the transfer summary."""
+    matrix = record.forgetting_matrix.with_row(stage.task, row)
+    stages = (*record.stages, stage)
+    metrics = sequence_metrics(list(matrix.tasks), list(matrix.stages), [list(r) for r in matrix.success])
+    summary = (_transfer_summary(stages) if has_references or record.forward_transfer
+               else record.forward_transfer)
+    return replace(record, stages=stages, forgetting_matrix=matrix,
+                   metrics=SequenceMetrics.from_json(metrics), forward_transfer=summary)

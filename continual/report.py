@@ -7,12 +7,14 @@ import json
 from pathlib import Path
 from typing import Any
 
-from paco.checkpoint import CONFIG_FILE, METRICS_FILE
+from continual.record import ExtensionRecord, GrowthRecord, SearchRecord, StageRecord
 from paco.envs import resolve_task, short_name
 from paco.errors import PacoError
+from paco.run_folder import CONFIG_FILE, METRICS_FILE
 
 Curve = list[tuple[float, float]]
-"""(env steps on the task, success) points, in step order."""
+"""(env steps on the task, success) points, in step order; where two points share a step
+(a stage's search and growth meet there), the later one is the policy that acts from then on."""
 
 
 def auc(curve: Curve, budget: float) -> float:
@@ -51,11 +53,13 @@ def matched_curves(curve: Curve, reference: Curve, budget: float) -> tuple[Curve
     held past it. The grid is the extension's own evaluation steps in the span, and after its
     last one (its stage is over and its policy no longer changes) the reference's. The
     extension's values there are its last; the reference's must be its own evaluations at
-    those steps. A reference missing one of them raises ValueError, which names the step."""
+    those steps. Where two of the extension's points share a step, the later one counts (at
+    the step where a stage's search ends, growth's first point: growth's policy acts from
+    there). A reference missing one of them raises ValueError, which names the step."""
     if not curve or not reference:
         raise ValueError("both curves need at least one point")
     span = min(float(budget), max(x for x, _ in reference))
-    ours = dict(sorted(curve))
+    ours = dict(sorted(curve, key=lambda p: p[0]))  # a stable sort: the later point stays
     theirs = dict(reference)
     last = max(ours)
     grid = sorted({x for x in ours if x <= span} | {x for x in theirs if last < x <= span})
@@ -144,10 +148,11 @@ def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.2f}"
 
 
-def _updates_line(part: dict[str, Any]) -> str:
+def _updates_line(part: SearchRecord | GrowthRecord) -> str:
     """A phase's updates, masked updates and critic loss from start to end."""
-    return (f"{part['updates']} updates, {part['masked_updates']} masked as extreme; critic loss "
-            f"{_num(part['critic_loss_start'])} -> {_num(part['critic_loss_end'])} "
+    stats = part.stats
+    return (f"{part.updates} updates, {stats['masked_updates']} masked as extreme; critic loss "
+            f"{_num(stats['critic_loss_start'])} -> {_num(stats['critic_loss_end'])} "
             f"(means of its first and last updates)")
 
 
@@ -155,72 +160,74 @@ def _num(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.4g}"
 
 
-def format_stage(stage: dict[str, Any], index: int, count: int) -> str:
-    """The lines of the report for one stage."""
-    decision = {
-        "subspace": "solved in the subspace (Φ unchanged)",
-        "grown": f"grown: Φ got {stage['k_after'] - stage['k_before']} new group(s) per layer",
-        "subspace-below-threshold": "kept in the subspace below the threshold (--grow-groups 0)",
-        "finetuned": "fine-tuned: all of Φ and w_new trained on it (--method finetune)",
-    }[stage["decision"]]
-    tuned = "fine-tuning" if stage["decision"] == "finetuned" else "growth"
-    found = stage["search"]
-    chosen = next(c["name"] for c in found["candidates"] if c["chosen"])
-    old = stage["old_tasks"]
-    lines = [f"stage {index}/{count}: {stage['task']}"]
-    for name, part in (("search", stage["search"]), (tuned, stage["growth"])):
-        if part and part.get("updates") and part.get("masked_updates") == part["updates"]:
-            lines.append(f"  WARNING:      all {part['updates']} updates of the {name} were masked as "
+DECISIONS = {
+    "subspace": "solved in the subspace (Φ unchanged)",
+    "grown": "grown: Φ got {groups} new group(s) per layer",
+    "subspace-below-threshold": "kept in the subspace below the threshold (--grow-groups 0)",
+    "finetuned": "fine-tuned: all of Φ and w_new trained on it (--method finetune)",
+}
+"""How the report words each stage decision."""
+
+
+def _masked_warnings(stage: StageRecord, tuned: str) -> list[str]:
+    """A WARNING line for each phase whose updates were all masked as extreme."""
+    lines = []
+    for name, part in (("search", stage.search), (tuned, stage.growth)):
+        if part and part.updates and part.stats.get("masked_updates") == part.updates:
+            lines.append(f"  WARNING:      all {part.updates} updates of the {name} were masked as "
                          "extreme (non-finite loss): the new task learned nothing there")
+    return lines
+
+
+def format_stage(stage: StageRecord, index: int, count: int) -> str:
+    """The lines of the report for one stage."""
+    decision = DECISIONS[stage.decision].format(groups=stage.k_after - stage.k_before)
+    tuned = "fine-tuning" if stage.decision == "finetuned" else "growth"
+    found, old = stage.search, stage.old_tasks
+    lines = [f"stage {index}/{count}: {stage.task}", *_masked_warnings(stage, tuned)]
     lines += [
         f"  decision:     {decision}",
-        f"  search:       {found['strategy']}, best success {found['best']['success']:.2f} "
-        f"(threshold {stage['threshold']:.2f}) after {found['steps']} steps; "
-        f"best candidate: {chosen}",
+        f"  search:       {found.strategy}, best success {found.best.success:.2f} "
+        f"(threshold {stage.threshold:.2f}) after {found.steps} steps; "
+        f"best candidate: {found.chosen}",
     ]
-    if found.get("updates"):
+    if found.updates:
         lines.append(f"  search SAC:   {_updates_line(found)}")
-    if stage["growth"]:
-        g = stage["growth"]
-        lines.append(f"  {tuned + ':':<13} {g['steps']} SAC steps, best success "
-                     f"{g['best']['success']:.2f}")
-        if g.get("updates"):
+    if g := stage.growth:
+        lines.append(f"  {tuned + ':':<13} {g.steps} SAC steps, best success {g.best.success:.2f}")
+        if g.updates:
             lines.append(f"  {tuned + ' SAC:':<13} {_updates_line(g)}")
+    floats = "" if stage.policy_floats is None else f" ({stage.policy_floats:,} policy floats)"
+    distinct = "" if stage.distinct_episodes is None else f", {stage.distinct_episodes} distinct"
     lines += [
-        f"  new task:     success {stage['success']:.2f} as `paco eval` measures it "
-        f"({stage['episodes']} episodes{_distinct(stage)}, not the ones the search scored)",
-        f"  env steps:    {stage['steps']} learning + {stage['eval_steps']} in evaluations",
-        f"  K:            {stage['k_before']} -> {stage['k_after']}"
-        + (f" ({stage['policy_floats']:,} policy floats)" if "policy_floats" in stage else ""),
-        f"  forgetting:   max |Δaction| on the old tasks = {old['max_abs_action_diff']:g} "
-        f"({old['probe_observations']} probe observations; "
-        + ", ".join(f"{k} {v:g}" for k, v in old["action_diff_by_path"].items()) + ")",
+        f"  new task:     success {stage.success:.2f} as `paco eval` measures it "
+        f"({stage.episodes} episodes{distinct}, not the ones the search scored)",
+        f"  env steps:    {stage.steps} learning + {stage.eval_steps} in evaluations",
+        f"  K:            {stage.k_before} -> {stage.k_after}{floats}",
+        f"  forgetting:   max |Δaction| on the old tasks = {old.max_abs_action_diff:g} "
+        f"({old.probe_observations} probe observations; "
+        + ", ".join(f"{k} {v:g}" for k, v in old.action_diff_by_path.items()) + ")",
     ]
-    for task, before in old["success_before"].items():
-        lines.append(f"    {task:<28} success {before:.2f} -> {old['success_after'][task]:.2f}")
-    if "forward_transfer" in stage:
-        lines.append(f"  forward transfer: {_pct(stage['forward_transfer'])}")
-    lines.append(f"  wall time:    {stage['wall_time_s'] / 60:.1f} min")
+    for task, before in old.success_before.items():
+        lines.append(f"    {task:<28} success {before:.2f} -> {old.success_after[task]:.2f}")
+    if stage.transfer is not None:
+        lines.append(f"  forward transfer: {_pct(stage.transfer.value)}")
+    lines.append(f"  wall time:    {stage.wall_time_s / 60:.1f} min")
     return "\n".join(lines)
 
 
-def _distinct(stage: dict[str, Any]) -> str:
-    """``, D distinct`` for a stage whose report says how many of its episodes differ."""
-    return f", {stage['distinct_episodes']} distinct" if "distinct_episodes" in stage else ""
-
-
-def format_report(record: dict[str, Any]) -> str:
+def format_report(record: ExtensionRecord) -> str:
     """The whole report: every stage, then the forgetting summary and the output files."""
-    stages = record["stages"]
+    stages = record.stages
     parts = [format_stage(s, i + 1, len(stages)) for i, s in enumerate(stages)]
-    drift = max((s["old_tasks"]["max_abs_action_diff"] for s in stages), default=0.0)
+    drift = max((s.old_tasks.max_abs_action_diff for s in stages), default=0.0)
     summary = [f"forgetting over all stages: max |Δaction| = {drift:g}"]
-    if metrics := record.get("metrics"):
-        drops = ", ".join(f"{short_name(t)} {_pct(v)}" for t, v in metrics["forgetting"].items())
-        summary.append(f"after the last stage: average success {_pct(metrics['average_success'])}"
+    if metrics := record.metrics:
+        drops = ", ".join(f"{short_name(t)} {_pct(v)}" for t, v in metrics.forgetting.items())
+        summary.append(f"after the last stage: average success {_pct(metrics.average_success)}"
                        f"; forgetting (success drop) {drops}")
-    if record.get("forward_transfer"):
-        summary.append(f"mean forward transfer: {_pct(record['forward_transfer']['mean'])}")
-    summary += [f"extended checkpoint: {record['checkpoint']}",
-                f"report: {record['report']}"]
+    if record.forward_transfer:
+        summary.append(f"mean forward transfer: {_pct(record.forward_transfer.mean)}")
+    summary += [f"extended checkpoint: {record.checkpoint}",
+                f"report: {record.report}"]
     return "\n\n".join(parts) + "\n\n" + "\n".join(summary)

@@ -277,7 +277,7 @@ NETWORKS: dict[str, NetworkSpec] = {
 }
 """``agent.network`` -> its `NetworkSpec`. This table is the one place a network is declared:
 configs, the agent, the trainers, the loader and the fast path read it. A new network is
-one more entry (see the README's "Adding a network")."""
+one more entry (see the manual's docs/adding-a-network.md)."""
 
 
 def actor_log_std(raw: Any, transform: str, tanh: Callable[[Any], Any]) -> Any:

@@ -189,7 +189,7 @@ def grown_extension(base: Path, out: Path, task: str) -> list[float]:
     point's w."""
     rc = main(["extend", "--checkpoint", str(base), "--out", str(out), "--new-task", task,
                "--search-steps", "0", "--threshold", "1", "--grow-groups", "1",
-               "--grow-steps", "0", "--grow-init", "best", "--eval-episodes", "1",
+               "--grow-steps", "0", "--set", "extend.grow_init=best", "--eval-episodes", "1",
                "--no-progress"])
     assert rc == 0
     (stage,) = json.loads((out / "extension.json").read_text())["stages"]
@@ -249,7 +249,7 @@ def test_pca_needs_three_tasks(two_task_run, capsys):
 def no_bases(tmp_path, monkeypatch):
     """An empty working folder, and a paco installed without its shipped bases (a wheel)."""
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr("paco.checkpoint.SHIPPED_ROOT", tmp_path / "no-shipped-bases")
+    monkeypatch.setattr("paco.bases.SHIPPED_ROOT", tmp_path / "no-shipped-bases")
 
 
 def test_no_checkpoint_anywhere(no_bases, capsys):

@@ -15,6 +15,8 @@ import torch
 import paco
 from continual.extend import action_drift
 from continual.growth import comp_layers, freeze_old_groups, grow, old_groups_equal
+from continual.options import RECIPES
+from continual.record import ExtensionRecord
 from continual.report import auc, format_report, forward_transfer, reference_curve, steps_to
 from continual.scoring import Score, Scorer, best_index, reaches
 from continual.search import _ranks
@@ -104,7 +106,7 @@ def test_finetune_trains_all_of_phi_on_the_new_task_and_changes_the_old_policies
     assert torch.equal(new["composition"][:2], old["composition"])  # old rows as they were
     assert stage["old_tasks"]["max_abs_action_diff"] > 0  # so their policies moved with Φ
     assert paco.load(out).tasks == ["reach-v3", "push-v3", "reach-wall-v3"]
-    assert "fine-tuned" in format_report(record)
+    assert "fine-tuned" in format_report(ExtensionRecord.from_json(record))
 
 
 def test_cmaes_growth_keeps_old_actions_bit_identical(smoke, tmp_path):
@@ -185,9 +187,10 @@ def test_growth_starts_at_best_point_and_adam_leaves_old_groups_alone(fused):
 def test_a_failing_search_gives_up_and_growth_gets_its_steps(smoke, tmp_path):
     init, alpha = "fresh", "reset"
     record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "200",
-                     "--search-patience", "60", "--eval-every", "60", "--threshold", "1",
-                     "--grow-steps", "60", "--grow-init", init, "--grow-alpha", alpha,
-                     "--grow-w", "one-hot")
+                     "--set", "extend.search_patience=60", "--eval-every", "60", "--threshold", "1",
+                     "--grow-steps", "60", "--set", f"extend.grow_init={init}",
+                     "--set", f"extend.grow_alpha={alpha}",
+                     "--set", "extend.grow_w=one-hot")
     stage = record["stages"][0]
     assert stage["decision"] == "grown"
     # success 0 at the first evaluation past the patience: the search stops there, and
@@ -227,9 +230,9 @@ def test_search_start_candidate_begins_at_the_candidates_temperature(smoke, tmp_
     base = paco.load(smoke).agent
     for start in ("candidate", "fresh"):
         record = _extend(smoke, tmp_path / start, "--new-task", "assembly-v3", "--search-steps",
-                         "40", "--eval-every", "40", "--search-patience", "0", "--threshold",
-                         "1", "--grow-steps", "0", "--grow-alpha", "search", "--search-start",
-                         start)
+                         "40", "--eval-every", "40", "--set", "extend.search_patience=0", "--threshold",
+                         "1", "--grow-steps", "0", "--set", "extend.grow_alpha=search",
+                         "--set", f"extend.search_start={start}")
         stage = record["stages"][0]
         assert stage["search"]["updates"] == 0
         chosen = next(i for i, c in enumerate(stage["search"]["candidates"]) if c["chosen"])
@@ -244,8 +247,9 @@ def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_
                                                                      alpha):
     """With no growth steps, the new task's groups and α are where the recipe starts them."""
     record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "60",
-                     "--search-patience", "60", "--eval-every", "60", "--threshold", "1",
-                     "--grow-steps", "0", "--grow-init", init, "--grow-alpha", alpha)
+                     "--set", "extend.search_patience=60", "--eval-every", "60", "--threshold", "1",
+                     "--grow-steps", "0", "--set", f"extend.grow_init={init}",
+                     "--set", f"extend.grow_alpha={alpha}")
     stage = record["stages"][0]
     assert stage["search"]["updates"] > 0 and stage["growth"]["steps"] == 0
     assert stage["old_tasks"]["max_abs_action_diff"] == 0.0  # under every recipe
@@ -267,23 +271,13 @@ def test_growth_recipe_sets_the_new_groups_start_and_the_temperature(smoke, tmp_
             assert weight.abs().max() <= 1 / weight.shape[0] ** 0.5
 
 
-@pytest.mark.parametrize(("init", "alpha", "critic", "w", "search_start"), [
-    ("fresh", "reset", "fresh", "one-hot", "fresh"),   # scratch
-    ("fresh", "reset", "search", "learned", "fresh"),  # fresh
-    ("fresh", "reset", "search", "one-hot", "fresh"),  # fresh-fixed-w
-    ("best", "search", "search", "learned", "fresh"),  # best
-    ("best", "reset", "search", "learned", "fresh"),   # best-reset
-    ("best", "search", "shared", "one-hot", "fresh"),  # best-shared(-p10k), the default
-    ("best", "search", "search", "one-hot", "candidate"),  # keep
-])
-def test_every_growth_recipe_keeps_the_old_tasks_bit_identical(smoke, tmp_path, init, alpha,
-                                                               critic, w, search_start):
+@pytest.mark.parametrize("recipe", sorted(RECIPES))
+def test_every_growth_recipe_keeps_the_old_tasks_bit_identical(smoke, tmp_path, recipe):
     """The growth study's recipes, each with search and growth updates: the old tasks'
     groups, W rows and actions are unchanged."""
     record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "60",
-                     "--search-patience", "0", "--eval-every", "60", "--threshold", "1",
-                     "--grow-steps", "120", "--grow-init", init, "--grow-alpha", alpha,
-                     "--grow-critic", critic, "--grow-w", w, "--search-start", search_start)
+                     "--eval-every", "60", "--threshold", "1", "--grow-steps", "120",
+                     "--recipe", recipe, "--set", "extend.search_patience=0")
     stage = record["stages"][0]
     assert stage["decision"] == "grown" and stage["growth"]["updates"] > 0
     assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
@@ -299,8 +293,9 @@ def test_grow_critic_shared_starts_the_critics_new_groups_at_the_best_point(smok
     """--grow-critic shared: each critic layer's new group is the base's critic composed at
     the search's best w, so the new task's Q starts as the shared critic's at that point."""
     record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "60",
-                     "--search-patience", "60", "--eval-every", "60", "--threshold", "1",
-                     "--grow-steps", "0", "--grow-init", "best", "--grow-critic", "shared")
+                     "--set", "extend.search_patience=60", "--eval-every", "60", "--threshold", "1",
+                     "--grow-steps", "0", "--set", "extend.grow_init=best",
+                     "--set", "extend.grow_critic=shared")
     stage = record["stages"][0]
     assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
     state, base = _agent_state(tmp_path / "ext"), paco.load(smoke).agent
@@ -327,9 +322,10 @@ def test_search_start_candidate_trains_a_copy_of_the_shared_critic(smoke, tmp_pa
     for search_start in ("candidate", "fresh"):
         out = tmp_path / search_start
         record = _extend(smoke, out, "--new-task", "assembly-v3", "--search-steps", "60",
-                         "--search-patience", "0", "--eval-every", "60", "--threshold", "1",
-                         "--grow-steps", "0", "--grow-init", "best", "--grow-critic", "search",
-                         "--search-start", search_start)
+                         "--set", "extend.search_patience=0", "--eval-every", "60", "--threshold", "1",
+                         "--grow-steps", "0", "--set", "extend.grow_init=best",
+                         "--set", "extend.grow_critic=search",
+                         "--set", f"extend.search_start={search_start}")
         assert record["options"]["search_start"] == search_start
         stage = record["stages"][0]
         updates = stage["search"]["updates"]
@@ -357,8 +353,9 @@ def test_grow_critic_fresh_draws_the_critics_new_groups_anew(smoke, tmp_path):
     states = {}
     for critic in ("search", "fresh"):
         record = _extend(smoke, tmp_path / critic, "--new-task", "assembly-v3", "--search-steps",
-                         "60", "--search-patience", "60", "--eval-every", "60", "--threshold",
-                         "1", "--grow-steps", "0", "--grow-init", "fresh", "--grow-critic", critic)
+                         "60", "--set", "extend.search_patience=60", "--eval-every", "60", "--threshold",
+                         "1", "--grow-steps", "0", "--set", "extend.grow_init=fresh",
+                         "--set", f"extend.grow_critic={critic}")
         assert record["options"]["grow_critic"] == critic
         assert record["stages"][0]["old_tasks"]["max_abs_action_diff"] == 0.0
         states[critic] = _agent_state(tmp_path / critic)
@@ -692,7 +689,8 @@ def test_extend_learns_on_a_base_whose_loss_starts_above_epsilon(smoke, tmp_path
     out = tmp_path / "ext"
     record = _extend(base, out, "--new-task", "reach-wall-v3", "--search-steps", "120",
                      "--grow-steps", "120", "--eval-every", "40", "--threshold", "1",
-                     "--eval-episodes", "1", "--search-patience", "0", "--grow-w", "learned")
+                     "--eval-episodes", "1", "--set", "extend.search_patience=0",
+                     "--set", "extend.grow_w=learned")
     # (w_new learns after growth here, so that its moving shows growth's updates work)
     # --no-progress still says what happens: a line per phase and per evaluation, in order
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("[1/1] reach-wall")]
@@ -714,11 +712,12 @@ def test_extend_learns_on_a_base_whose_loss_starts_above_epsilon(smoke, tmp_path
         assert torch.equal(new[name][:2], old[name]), name  # the old groups, bit for bit
     assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
 
-    report = format_report(record)
+    report = format_report(ExtensionRecord.from_json(record))
     assert "masked as extreme;" in report and "WARNING" not in report
     stuck = json.loads(json.dumps(record))
     stuck["stages"][0]["growth"]["masked_updates"] = growth["updates"]
-    assert f"all {growth['updates']} updates of the growth were masked" in format_report(stuck)
+    assert f"all {growth['updates']} updates of the growth were masked" in \
+        format_report(ExtensionRecord.from_json(stuck))
 
 
 def test_growth_from_scratch_learns_update_for_update_as_a_new_one_group_sac():
@@ -777,7 +776,8 @@ def test_resume_continues_an_interrupted_sequence_as_if_never_stopped(smoke, tmp
     import sys
     import time
 
-    steps = ["--search-steps", "60", "--eval-every", "60", "--grow-steps", "60", "--threshold", "1"]
+    steps = ["--search-steps", "60", "--eval-every", "60", "--grow-steps", "60", "--threshold", "1",
+             "--recipe", "scratch", "--set", "extend.search_patience=0"]
     tasks = ["--new-task", "reach-wall-v3", "--new-task", "button-press-v3"]
     whole = _extend(smoke, tmp_path / "whole", *tasks, *steps)
 
@@ -793,15 +793,20 @@ def test_resume_continues_an_interrupted_sequence_as_if_never_stopped(smoke, tmp
     report = json.loads((cut / "extension.json").read_text())
     assert [s["task"] for s in report["stages"]] == ["reach-wall-v3"], "killed too late"
 
-    # the report's options are kept: another one is refused
+    # the report's options are kept (its recipe too): another one is refused
     assert main(["extend", "--resume", str(cut), "--search-steps", "100"]) == 2
+    assert main(["extend", "--resume", str(cut), "--recipe", "keep"]) == 2
+    assert main(["extend", "--resume", str(cut), "--set", "extend.grow_w=learned"]) == 2
     moved = tmp_path / "moved"  # as a folder committed on one machine, resumed on another
     cut.rename(moved)
     cut = moved
     assert main(["extend", "--resume", str(cut), "--no-progress"]) == 0
     assert json.loads((cut / "extension.json").read_text())["report"] == str(cut / "extension.json")
     resumed = json.loads((cut / "extension.json").read_text())
-    for key in ("forgetting_matrix", "metrics", "new_tasks", "base_checkpoint", "references"):
+    assert resumed["format"] == 2 and resumed["options"]["recipe"] == "scratch"
+    assert resumed["options"]["search_patience"] == 0 and resumed["options"]["grow_critic"] == "fresh"
+    for key in ("options", "forgetting_matrix", "metrics", "new_tasks", "base_checkpoint",
+                "references"):
         assert resumed[key] == whole[key], key
     for a, b in zip(resumed["stages"], whole["stages"], strict=True):
         assert {k: v for k, v in a.items() if k != "wall_time_s"} == \

@@ -1,5 +1,6 @@
-"""Adding a network is one entry in `paco.nn.NETWORKS`: this file does only that (the README's
-recipe), and the network then trains, checkpoints, loads in ``paco eval`` and acts in torch."""
+"""Adding a network is one entry in `paco.nn.NETWORKS`: this file does only that (the manual's
+recipe, docs/adding-a-network.md), and the network then trains, checkpoints, loads in
+``paco eval`` and acts in torch."""
 
 from __future__ import annotations
 

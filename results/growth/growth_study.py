@@ -19,8 +19,10 @@ there, so it continues across machines. Run from the repository root, one study 
 
     python results/growth/growth_study.py --tasks drawer-close-v3,plate-slide-v3 --seeds 0,1
 
-``--recipes`` picks among `RECIPES`; ``--dry-run`` prints the commands; ``--report-only``
-runs nothing and reports (and keeps the records of) the runs that have finished.
+``--recipes`` picks among `continual.options.RECIPES` (``paco extend --recipe``; the study's
+names are theirs, ``best-shared-p10k`` being the default's); ``--dry-run`` prints the
+commands; ``--report-only`` runs nothing and reports (and keeps the records of) the runs that
+have finished.
 """
 
 from __future__ import annotations
@@ -28,44 +30,16 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import json
 import shutil
 import statistics
 import subprocess
 import sys
 from pathlib import Path
 
+from continual.options import RECIPES
+from continual.record import read_record
 from continual.report import Curve, forward_transfer, mean_curve, reference_curve, steps_to
 
-
-def _recipe(start: str, init: str, alpha: str, critic: str, w: str, patience: int) -> list[str]:
-    return ["--search-start", start, "--grow-init", init, "--grow-alpha", alpha,
-            "--grow-critic", critic, "--grow-w", w, "--search-patience", str(patience)]
-
-
-RECIPES: dict[str, list[str]] = {
-    # a fresh actor group and temperature, as from scratch; a failing search stops at 5k
-    "fresh": _recipe("fresh", "fresh", "reset", "search", "learned", 5000),
-    # paco's growth before this study: start at Φ w*, keep the search's α, search it all
-    "best": _recipe("fresh", "best", "search", "search", "learned", 0),
-    # as fresh, and w_new stays one-hot: the new groups alone learn, as a network from scratch
-    "fresh-fixed-w": _recipe("fresh", "fresh", "reset", "search", "one-hot", 5000),
-    # the best point's start, but a fresh α and the early stop
-    "best-reset": _recipe("fresh", "best", "reset", "search", "learned", 5000),
-    # actor and critic both start at the best point: the actor's new groups at Φ w*, the
-    # critic's at the shared critic composed at w* (results section 5, the search traces)
-    "best-shared": _recipe("fresh", "best", "search", "shared", "one-hot", 5000),
-    # search and growth both start where the best candidate is: the search with a copy of the
-    # shared critic and the candidate's temperature, growth at Φ w* with the critic the search
-    # trained; a search whose best success has not risen for 5k steps gives up
-    "keep": _recipe("candidate", "best", "search", "search", "one-hot", 5000),
-    # a fresh search that may improve the candidate (stopping once its best success has not
-    # risen for 10k steps), then growth from the best point with the shared critic there
-    "best-shared-p10k": _recipe("fresh", "best", "search", "shared", "one-hot", 10000),
-    # everything new starts as from scratch: actor and critic groups, α, and w_new one-hot;
-    # only the replay buffer (the search's transitions) is kept
-    "scratch": _recipe("fresh", "fresh", "reset", "fresh", "one-hot", 5000),
-}
 THRESHOLD = 0.8
 
 
@@ -108,7 +82,7 @@ def base_settings(base: str) -> list[str]:
     """The base's settings that its extensions learn with and its preset may lack (goals,
     episode length, target entropy), as options for the references, so that both sides of
     the forward transfer learn the same task with the same SAC."""
-    from paco.checkpoint import load_checkpoint, named
+    from paco.bases import load_checkpoint, named
     from paco.config import from_dict
 
     cfg = from_dict(load_checkpoint(named(base))[0]["config"])
@@ -150,28 +124,23 @@ def extension(task: str, recipe: str, seed: int, ref: Path, a: argparse.Namespac
     cmd = ["paco", "extend", "--checkpoint", a.base, "--new-task", task, "--seed", str(seed),
            "--search-steps", str(a.search_steps), "--grow-steps", str(a.steps - a.search_steps),
            "--eval-every", str(a.eval_every), "--reference", str(ref), "--out", str(folder),
-           "--no-progress", "--no-tensorboard", *RECIPES[recipe]]
+           "--no-progress", "--no-tensorboard", "--recipe", recipe]
     run(cmd, a.runs / f"{recipe}-{task}-s{seed}.log", a)
     if not a.dry_run:
         keep_records(folder, a)
     return folder
 
 
-def stage_curve(stage: dict) -> Curve:
-    growth = stage["growth"]["curve"] if stage["growth"] else []
-    return [(p["steps"], p["success"]) for p in stage["search"]["curve"] + growth]
-
-
 def row(task: str, recipe: str, seed: int, folder: Path, refs: list[Curve], budget: int) -> dict:
-    stage = json.loads((folder / "extension.json").read_text())["stages"][0]
-    curve = stage_curve(stage)
-    return {"task": task, "recipe": recipe, "seed": seed, "decision": stage["decision"],
-            "search_steps": stage["search"]["steps"],
+    stage = read_record(folder / "extension.json").stages[0]
+    curve: Curve = stage.curve
+    return {"task": task, "recipe": recipe, "seed": seed, "decision": stage.decision,
+            "search_steps": stage.search.steps,
             "steps_to_0.8": steps_to(curve, THRESHOLD),
             "scratch_steps_to_0.8": " ".join(str(steps_to(r, THRESHOLD)) for r in refs),
             "reference_seeds": len(refs),
             "forward_transfer": forward_transfer(curve, mean_curve(refs), budget),
-            "final_success": curve[-1][1], "wall_time_s": stage["wall_time_s"]}
+            "final_success": curve[-1][1], "wall_time_s": stage.wall_time_s}
 
 
 def _mean_std(values: list[float]) -> str:
