@@ -22,6 +22,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from analysis.benchmark import Side, Summary, summarize
 from analysis.intervals import iqm_ci, mean_ci
 from continual.report import Curve, forward_transfer, mean_curve, reference_curve, steps_to
 from paco.envs import short_name
@@ -552,6 +553,90 @@ STUDIES = {
     "window-open": "results/transfer/study-window-open/runs",
     "growth": "results/growth/runs",
 }
+# ---------------------------------------------------------------- builders: the extension benchmark
+
+BENCHMARK = "results/benchmark"
+
+
+def _benchmark(rec: Records) -> tuple[dict, Summary]:
+    study = rec.json(f"{BENCHMARK}/tasks.json")
+    return study, summarize(study, rec.path(f"{BENCHMARK}/runs"))
+
+
+def build_benchmark_setup(rec: Records) -> str:
+    """The benchmark as fixed in tasks.json, and how many of its runs have records."""
+    study, summary = _benchmark(rec)
+    b = study["budget"]
+    planned = len(study["seeds"]) * len(study["tasks"])
+    done = {side: sum(len(r.sides[m].seeds) for r in summary.tasks if m in r.sides)
+            for side, m in (("extension", "paco"), ("fine-tuning", "finetune"))}
+    done["reference"] = sum(len(r.reference_seeds) for r in summary.tasks)
+    items = [
+        f"base: the shipped `{study['base']}` ({', '.join(short_name(t) for t in study['base_tasks'])})",
+        f"tasks: {len(study['tasks'])} drawn with seed {study['seed']} by `{study['rule']}`, "
+        "leaving out the base's tasks and the four the default recipe was chosen on ("
+        + ", ".join(short_name(t) for t in study["tuning_tasks"]) + ")",
+        f"budget: {_k(b['steps'])} env steps per task (search ≤ {_k(b['search_steps'])}, "
+        f"then growth), evaluated every {_k(b['eval_every'])} on {b['eval_episodes']} planned "
+        "episodes",
+        "seeds: " + ", ".join(map(str, study["seeds"])) + " per side; forward transfer against the "
+        "mean of the task's reference seeds",
+        "runs with records: " + ", ".join(f"{side} {n} of {planned}" for side, n in done.items())
+        + f"; tasks with every run: {summary.complete} of {len(study['tasks'])}",
+    ]
+    return "\n".join(f"- {item}" for item in items)
+
+
+def _ft_cell(side: Side | None) -> str:
+    if side is None:
+        return "not run yet"
+    values = [v for v in side.forward_transfer if v is not None]
+    return _interval(values) if values else "n/a"
+
+
+def _first(values: list[int | None]) -> str:
+    return ", ".join(_k(v) for v in values) or "–"
+
+
+def _finals(values: list[float]) -> str:
+    return " ".join(f"{v:.1f}" for v in values) or "–"
+
+
+def build_benchmark_tasks(rec: Records) -> str:
+    """Per task: forward transfer of each method (mean, 95 % interval, n), first ≥ 0.8 and
+    final success per seed for every side, K after the stage, and the old tasks' drift."""
+    _, summary = _benchmark(rec)
+    rows = []
+    for r in summary.tasks:
+        paco, tune = r.sides.get("paco"), r.sides.get("finetune")
+        rows.append([short_name(r.task), _ft_cell(paco), _ft_cell(tune),
+                     " / ".join(_first(x.first_success) if x else "–" for x in (paco, tune))
+                     + f" / {_first(r.reference_first_success)}",
+                     " / ".join(_finals(x.final_success) if x else "–" for x in (paco, tune))
+                     + f" / {_finals(r.reference_final_success)}",
+                     ", ".join(map(str, paco.k_after)) if paco else "–",
+                     f"{max(paco.max_action_diff):g}" if paco else "–"])
+    head = ["task", "FT, paco extend [95 % CI]", "FT, fine-tuning [95 % CI]",
+            f"first ≥ {THRESHOLD:g} per seed: paco / fine-tuning / scratch",
+            "final success per seed: paco / fine-tuning / scratch", "K after (paco)",
+            "max \\|Δaction\\| on old tasks (paco)"]
+    return "\n".join(_table(head, rows))
+
+
+def build_benchmark_aggregate(rec: Records) -> str:
+    """Over the benchmark: the IQM of forward transfer over every task × seed run with its
+    stratified bootstrap interval, and the fraction of runs above 0, for each method."""
+    _, summary = _benchmark(rec)
+    rows = []
+    for method, label in (("paco", "`paco extend` (default recipe)"), ("finetune", "fine-tuning")):
+        tasks = sum(method in r.sides for r in summary.tasks)
+        iqm = summary.forward_transfer_iqm[method]
+        rows.append([label, f"{iqm.format().replace('-', '−')}, {tasks} tasks",
+                     summary.positive_fraction[method].format()])
+    return "\n".join(_table(["method", "FT: IQM over task × seed runs [95 % CI]",
+                              "fraction of runs with FT > 0 [95 % Wilson CI]"], rows))
+
+
 BUILDERS: dict[str, Builder] = {
     "software": build_software,
     "transfer-base": build_transfer_base,
@@ -563,6 +648,9 @@ BUILDERS: dict[str, Builder] = {
     "cpu5-setup": build_cpu5_setup,
     "cpu5-summary": build_cpu5_summary,
     "cpu5-stages": build_cpu5_stages,
+    "benchmark-setup": build_benchmark_setup,
+    "benchmark-tasks": build_benchmark_tasks,
+    "benchmark-aggregate": build_benchmark_aggregate,
 }
 for _prefix, _rel in STUDIES.items():
     for _suffix, _build in (("setup", build_study_setup), ("runs", build_extension_runs),

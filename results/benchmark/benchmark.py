@@ -14,6 +14,7 @@ root::
 
     python results/benchmark/benchmark.py draw --seed 0
     nohup python results/benchmark/benchmark.py run --jobs 2 > checkpoints/benchmark.log &
+    python results/benchmark/benchmark.py report      # summary.json, from the records
 
 Each run is a normal run folder under ``checkpoints/benchmark/``. An interrupted reference is
 resumed (``paco train --resume``), a sequence with a finished stage too (``paco extend
@@ -183,6 +184,7 @@ def main() -> None:
     d.add_argument("--seed", type=int, required=True)
     d.add_argument("--count", type=int, default=10)
     sub.add_parser("sequence", help="fix the cpu5 sequence study (cpu5.json)")
+    sub.add_parser("report", help="write summary.json from the benchmark's records")
     r = sub.add_parser("run", help="train the runs that have no record yet")
     r.add_argument("--plan", choices=sorted(PLANS), default="benchmark")
     r.add_argument("--jobs", type=int, default=2)
@@ -198,6 +200,14 @@ def main() -> None:
         study = draw(a.seed, a.count) if a.what == "draw" else sequence()
         file.write_text(json.dumps(study, indent=2) + "\n")
         print(json.dumps(study["tasks"]))
+        return
+    if a.what == "report":
+        from analysis.benchmark import summarize, summary_json
+
+        study = json.loads(PLANS["benchmark"].read_text())
+        summary = summarize(study, HERE / "runs")
+        (HERE / "summary.json").write_text(summary_json(study, summary, HERE / "runs"))
+        print(f"wrote {(HERE / 'summary.json').relative_to(ROOT)}")
         return
     study = json.loads(PLANS[a.plan].read_text())
     records = a.records or HERE / ("runs" if a.plan == "benchmark" else "cpu5")
