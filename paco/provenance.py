@@ -22,7 +22,22 @@ def versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[pkg] = "not installed"
     out["paco_commit"] = source_commit() or "unknown"
+    out["cpu"] = cpu_model()
     return out
+
+
+@functools.cache
+def cpu_model() -> str:
+    """The CPU's model name (runs repeat exactly only on the same kind of CPU: BLAS kernels
+    differ between vendors), from /proc/cpuinfo on Linux, else what the platform says."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
 
 
 @functools.cache

@@ -29,7 +29,8 @@ def test_smoke_run_writes_a_complete_run_folder(smoke_run):
     run = smoke_run.run_dir
     saved = json.loads((run / "config.json").read_text())
     assert saved["tasks"] == ["reach-v3", "push-v3"] and saved["seed"] == 0
-    assert set(saved["versions"]) >= {"paco", "torch", "metaworld", "mujoco"}
+    assert set(saved["versions"]) >= {"paco", "torch", "metaworld", "mujoco", "cpu"}
+    assert saved["versions"]["cpu"] not in ("", "unknown")  # the kind of CPU the run was made on
     assert saved["metaworld"]["reward_function_version"] == "v2"
     assert saved["metaworld"]["max_episode_steps"] == 50
     agent = saved["config"]["agent"]
