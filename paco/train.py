@@ -17,6 +17,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -159,9 +160,9 @@ def train(
         ckpt = newest_valid_checkpoint(run_dir) if resume else None
         if ckpt is not None and ckpt["env_steps"] >= config.total_steps:
             return _finished_run(run_dir, config, saved, ckpt, tasks)
-        trainer = _Trainer(config, run_dir, tasks, device, progress=progress, fault=fault,
-                           timings=timings)
-        return trainer.run(ckpt, resume)
+        trainer = _Trainer(config, run_dir, tasks, device, ckpt, resume, progress=progress,
+                           fault=fault, timings=timings)
+        return trainer.run()
 
 
 def _run_config(config: TrainConfig | None, run_dir: Path,
@@ -208,27 +209,58 @@ def _finished_run(run_dir: Path, config: TrainConfig, saved: TrainConfig | None,
 class _Trainer:
     """One run of the training loop, from its start (or resume) to its last checkpoint.
 
-    `run` reads as the loop's phases, in the order the work happens; each phase keeps its
-    own timing marks (`PhaseClock`) and its own checks that training has not diverged.
+    `__init__` builds everything the run works with; `run` reads as the loop's phases, in the
+    order the work happens; each phase keeps its own timing marks (`PhaseClock`) and its own
+    checks that training has not diverged.
     """
 
     def __init__(self, config: TrainConfig, run_dir: Path, tasks: list[str],
-                 device: torch.device, *, progress: bool, fault: FaultInjection | None,
+                 device: torch.device, ckpt: dict[str, Any] | None, resume: bool, *,
+                 progress: bool, fault: FaultInjection | None,
                  timings: dict[str, float] | None) -> None:
-        self.config = config
-        self.run_dir = run_dir
-        self.tasks = tasks
-        self.num_tasks = len(tasks)
-        self.device = device
-        self.progress = progress
-        self.fault = fault
-        self.timings = timings
+        """Seed, build the agent and the replay buffer, restore ``ckpt`` if there is one, write
+        config.json, open the logger and the envs, and start the clocks."""
+        self.config, self.run_dir, self.tasks, self.device = config, run_dir, tasks, device
+        self.num_tasks = num_tasks = len(tasks)
+        self.progress, self.fault, self.timings = progress, fault, timings
+        if progress:
+            print(f"run folder: {run_dir}", file=sys.stderr)
+        self.np_rng = seed_everything(config.seed)
+        start = _starting_point(config, run_dir, tasks, device, ckpt, resume, self.np_rng)
+        self.agent, self.buffer, self.metrics = start.agent, start.buffer, start.metrics
+        self.env_steps, self.updates, self.best = start.env_steps, start.updates, start.best
+        self.logger = _open_logger(run_dir, config, tasks, device,
+                                   self.env_steps if resume else None)
+        self.agent.to(device)
+        self.envs = make_vector_env(tasks, config.env, config.seed)
+        self.eval_envs = make_vector_env(tasks, config.env, config.seed, planned=True)
+        self.per_task_batch = max(1, config.agent.batch_size // num_tasks)
+        self.total_vsteps = -(-config.total_steps // num_tasks)
+        self.vstep = self.env_steps // num_tasks
+        self.fault_index = tasks.index(fault.task) if fault else None
+        first_obs = _first_observations(self.envs, ckpt, config.seed, self.vstep)
+        self.pre_reset_env_rng: str | None = None
+        self.learning_starts = _learning_starts(config.exploration_steps, run_dir, ckpt,
+                                                self.vstep)
         self.stopped_by_signal: int | None = None
+        self.stats = _StatsAccumulator(num_tasks, device)
+        self.bar = _progress_bar(self.total_vsteps * num_tasks, self.env_steps,
+                                 self.metrics.rows, progress)
+        self.start_time, self.timer_steps = time.time(), self.env_steps
+        self.success = np.full(num_tasks, np.nan)
+        self.mean_return: np.ndarray | None = None
+        self.distinct: int | None = None
+        self.curves = _Curves(self.logger, tasks, device,
+                              draws_w=NETWORKS[config.agent.network].learned_w)
+        self.clock = PhaseClock(sync=timings is not None and device.type == "cuda")
+        self.projection = _Projection(config.total_steps)
+        self.interval = _IntervalClock(self.clock, self.env_steps)
+        self.log_interval = _IntervalClock(self.clock, self.env_steps)
+        self.loop = ReplayLoop(self.envs, self.buffer, first_obs, self.clock.mark)
 
-    def run(self, ckpt: dict[str, Any] | None, resume: bool) -> RunResult:
-        """Start (or resume from ``ckpt``), then step until the run's last env step or a
-        signal; a signal writes a checkpoint before the run stops."""
-        self.start(ckpt, resume)
+    def run(self) -> RunResult:
+        """Step until the run's last env step or a signal; a signal writes a checkpoint before
+        the run stops."""
         with _StopFlag() as stop, one_blas_thread(), self.logger:
             while self.vstep < self.total_vsteps and stop.signum is None:
                 self.collect()
@@ -243,111 +275,6 @@ class _Trainer:
             if stop.signum is not None:
                 self.stop(stop.signum)
         return self.finish()
-
-    # start or resume
-
-    def start(self, ckpt: dict[str, Any] | None, resume: bool) -> None:
-        """Seed, build the agent and the replay buffer, restore ``ckpt`` if there is one, write
-        config.json, open the logger and the envs, and start the clocks."""
-        config, num_tasks = self.config, self.num_tasks
-        if self.progress:
-            print(f"run folder: {self.run_dir}", file=sys.stderr)
-        self.np_rng = seed_everything(config.seed)
-        self.agent = MultiTaskSAC(config.agent, num_tasks, OBS_DIM, ACTION_DIM)
-        self.buffer = TaskReplayBuffer(num_tasks, replay_capacity(config, num_tasks), OBS_DIM,
-                                       ACTION_DIM, self.device)
-        self.metrics = MetricsLog(self.run_dir / METRICS_FILE)
-        self.env_steps = self.updates = 0
-        if ckpt is not None:
-            self._restore(ckpt)
-        elif resume:
-            print(f"no valid checkpoint in {self.run_dir}; starting it from step 0",
-                  file=sys.stderr)
-            self.metrics.load(0)
-        self.best = read_best(self.run_dir) if resume else None
-        if ckpt is not None:
-            self.best = weigh_resumed(self.run_dir, ckpt, self.metrics.rows, self.best)
-        self.logger = self._open_logger(resume)
-        self.agent.to(self.device)
-        first_obs = self._open_envs(ckpt)
-        self.learning_starts = self._learning_starts(ckpt)
-        self._start_clocks()
-        self.loop = ReplayLoop(self.envs, self.buffer, first_obs, self.clock.mark)
-
-    def _learning_starts(self, ckpt: dict[str, Any] | None) -> int:
-        """The vector step of the first update: after the exploration steps, and on a resume
-        from a checkpoint without its replay buffer, after as many steps again of the current
-        policy, so that updates never sample an almost empty buffer."""
-        explore = self.config.exploration_steps
-        if ckpt is None or "buffer" in ckpt or self.vstep < explore:
-            return explore
-        print(f"{self.run_dir}: the checkpoint holds no replay buffer; refilling it with "
-              f"{explore} env steps per task of the current policy before updates resume",
-              file=sys.stderr)
-        return self.vstep + explore
-
-    def _restore(self, ckpt: dict[str, Any]) -> None:
-        """The agent, the step counts, the random streams, the buffer (if it was saved) and
-        the metrics rows of the checkpoint a run resumes from."""
-        self.agent = agent_from_checkpoint(ckpt, self.run_dir, self.device)
-        self.env_steps, self.updates = ckpt["env_steps"], ckpt["updates"]
-        restore_rng(ckpt["rng"], self.np_rng)
-        if "buffer" in ckpt:
-            self.buffer.load_state_dict(ckpt["buffer"])
-        self.metrics.load(self.env_steps)
-        print(f"resuming {self.run_dir} at {self.env_steps} env steps", file=sys.stderr)
-
-    def _open_logger(self, resume: bool) -> RunLogger:
-        """Write config.json, then open the run's logger (TensorBoard, W&B)."""
-        record = write_run_config(self.run_dir, self.config, self.tasks, self.device)
-        try:
-            return run_logger(self.run_dir, self.config.log, record,
-                              resume_step=self.env_steps if resume else None)
-        except PacoError:
-            if not resume:  # a new run that cannot log leaves no folder: the same command runs again
-                shutil.rmtree(self.run_dir, ignore_errors=True)
-            raise
-
-    def _open_envs(self, ckpt: dict[str, Any] | None) -> np.ndarray:
-        """The training and evaluation envs and the step counts; returns the first
-        observations (a resume on an episode boundary redoes the reset it saved)."""
-        config, num_tasks = self.config, self.num_tasks
-        self.envs = make_vector_env(self.tasks, config.env, config.seed)
-        self.eval_envs = make_vector_env(self.tasks, config.env, config.seed, planned=True)
-        self.per_task_batch = max(1, config.agent.batch_size // num_tasks)
-        self.total_vsteps = -(-config.total_steps // num_tasks)
-        self.vstep = self.env_steps // num_tasks
-        self.fault_index = self.tasks.index(self.fault.task) if self.fault else None
-        if ckpt is not None and "env_rng" in ckpt:
-            # The checkpoint fell on an episode boundary: redo the same reset, exactly.
-            restore_env_rng_state(self.envs, ckpt["env_rng"])
-            first_obs, _ = self.envs.reset()
-        else:  # a fresh run, or a stop mid-episode: start new, seeded episodes
-            first_obs, _ = self.envs.reset(
-                seed=[config.seed * 7919 + self.vstep + i for i in range(num_tasks)])
-        self.pre_reset_env_rng: str | None = None
-        return first_obs
-
-    def _start_clocks(self) -> None:
-        """The running statistics, the progress bar, the training curves and the clocks."""
-        config, device = self.config, self.device
-        self.stats = _StatsAccumulator(self.num_tasks, device)
-        rows = self.metrics.rows
-        last_success = float(rows[-1]["mean_success"]) if rows else float("nan")
-        self.bar = tqdm(total=self.total_vsteps * self.num_tasks, initial=self.env_steps,
-                        unit="step", unit_scale=True, dynamic_ncols=True,
-                        disable=not self.progress, file=sys.stderr, mininterval=1.0)
-        self.bar.set_postfix_str(f"success={last_success:.2f}")
-        self.start_time, self.timer_steps = time.time(), self.env_steps
-        self.success = np.full(self.num_tasks, np.nan)
-        self.mean_return: np.ndarray | None = None
-        self.distinct: int | None = None
-        self.curves = _Curves(self.logger, self.tasks, device,
-                              draws_w=NETWORKS[config.agent.network].learned_w)
-        self.clock = PhaseClock(sync=self.timings is not None and device.type == "cuda")
-        self.projection = _Projection(config.total_steps)
-        self.interval = _IntervalClock(self.clock, self.env_steps)
-        self.log_interval = _IntervalClock(self.clock, self.env_steps)
 
     # collect
 
@@ -487,6 +414,95 @@ class _Trainer:
         kept = run_checkpoints(self.run_dir)
         last = f"; the last good checkpoint is {kept[-1]}" if kept else ""
         return PacoError(f"training diverged at {self.env_steps} env steps: {what}{last}")
+
+
+@dataclass(frozen=True)
+class _StartingPoint:
+    """What a run starts from: a new agent and an empty buffer, or a checkpoint's."""
+
+    agent: MultiTaskSAC
+    buffer: TaskReplayBuffer
+    metrics: MetricsLog
+    env_steps: int
+    updates: int
+    best: dict[str, Any] | None
+    """The best checkpoint's record so far (`paco.checkpoint.read_best`), None for a new run."""
+
+
+def _starting_point(config: TrainConfig, run_dir: Path, tasks: list[str], device: torch.device,
+                    ckpt: dict[str, Any] | None, resume: bool,
+                    np_rng: np.random.Generator) -> _StartingPoint:
+    """A new agent and replay buffer; with ``ckpt``, the agent, the step counts, the random
+    streams, the buffer (if it was saved) and the metrics rows of the checkpoint a run
+    resumes from."""
+    num_tasks = len(tasks)
+    agent = MultiTaskSAC(config.agent, num_tasks, OBS_DIM, ACTION_DIM)
+    buffer = TaskReplayBuffer(num_tasks, replay_capacity(config, num_tasks), OBS_DIM,
+                              ACTION_DIM, device)
+    metrics = MetricsLog(run_dir / METRICS_FILE)
+    env_steps = updates = 0
+    if ckpt is not None:
+        agent = agent_from_checkpoint(ckpt, run_dir, device)
+        env_steps, updates = ckpt["env_steps"], ckpt["updates"]
+        restore_rng(ckpt["rng"], np_rng)
+        if "buffer" in ckpt:
+            buffer.load_state_dict(ckpt["buffer"])
+        metrics.load(env_steps)
+        print(f"resuming {run_dir} at {env_steps} env steps", file=sys.stderr)
+    elif resume:
+        print(f"no valid checkpoint in {run_dir}; starting it from step 0", file=sys.stderr)
+        metrics.load(0)
+    best = read_best(run_dir) if resume else None
+    if ckpt is not None:
+        best = weigh_resumed(run_dir, ckpt, metrics.rows, best)
+    return _StartingPoint(agent, buffer, metrics, env_steps, updates, best)
+
+
+def _open_logger(run_dir: Path, config: TrainConfig, tasks: list[str], device: torch.device,
+                 resume_step: int | None) -> RunLogger:
+    """Write config.json, then open the run's logger (TensorBoard, W&B); ``resume_step``: the
+    env steps a resumed run starts from, None for a new run."""
+    record = write_run_config(run_dir, config, tasks, device)
+    try:
+        return run_logger(run_dir, config.log, record, resume_step=resume_step)
+    except PacoError:
+        if resume_step is None:  # a new run that cannot log leaves no folder: the same command runs again
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+
+
+def _first_observations(envs: gym.vector.VectorEnv, ckpt: dict[str, Any] | None, seed: int,
+                        vstep: int) -> np.ndarray:
+    """The training envs' first observations (a resume on an episode boundary redoes the
+    reset it saved)."""
+    if ckpt is not None and "env_rng" in ckpt:
+        # The checkpoint fell on an episode boundary: redo the same reset, exactly.
+        restore_env_rng_state(envs, ckpt["env_rng"])
+        first_obs, _ = envs.reset()
+    else:  # a fresh run, or a stop mid-episode: start new, seeded episodes
+        first_obs, _ = envs.reset(seed=[seed * 7919 + vstep + i for i in range(envs.num_envs)])
+    return first_obs
+
+
+def _learning_starts(explore: int, run_dir: Path, ckpt: dict[str, Any] | None, vstep: int) -> int:
+    """The vector step of the first update: after the ``explore`` steps, and on a resume from
+    a checkpoint without its replay buffer, after as many steps again of the current policy,
+    so that updates never sample an almost empty buffer."""
+    if ckpt is None or "buffer" in ckpt or vstep < explore:
+        return explore
+    print(f"{run_dir}: the checkpoint holds no replay buffer; refilling it with "
+          f"{explore} env steps per task of the current policy before updates resume",
+          file=sys.stderr)
+    return vstep + explore
+
+
+def _progress_bar(total: int, initial: int, rows: list[dict[str, Any]], progress: bool) -> tqdm:
+    """The progress bar, showing the last evaluation's mean success of ``rows`` (metrics.csv)."""
+    last_success = float(rows[-1]["mean_success"]) if rows else float("nan")
+    bar = tqdm(total=total, initial=initial, unit="step", unit_scale=True, dynamic_ncols=True,
+               disable=not progress, file=sys.stderr, mininterval=1.0)
+    bar.set_postfix_str(f"success={last_success:.2f}")
+    return bar
 
 
 class _Projection:
