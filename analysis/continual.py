@@ -22,7 +22,8 @@ from matplotlib.patches import Rectangle
 from matplotlib.ticker import FuncFormatter
 
 from analysis import style
-from analysis.loader import Extension, Stage
+from analysis.loader import Extension
+from continual.record import StageRecord
 from continual.report import Curve, forward_transfer, learned_row, sequence_metrics
 from paco.envs import short_name
 
@@ -77,7 +78,7 @@ def _matrix(ax: plt.Axes, ext: Extension) -> AxesImage:
 
 def groups(ext: Extension, stem: Path) -> list[Path]:
     """K before the first stage and after each one, marked by each stage's decision."""
-    k = [ext.stages[0].num_groups_before] + [s.num_groups_after for s in ext.stages]
+    k = [ext.stages[0].k_before] + [s.k_after for s in ext.stages]
     labels = ["base"] + [short_name(s.task) for s in ext.stages]
     fig, ax = style.new_figure(1.6 + 0.9 * len(labels), 3.6)
     x = np.arange(len(k))
@@ -109,23 +110,39 @@ def new_tasks(ext: Extension, references: dict[str, Curve], stem: Path) -> list[
         steps = [p[0] for p in stage.curve]
         ax.plot(steps, [100 * p[1] for p in stage.curve], marker="o", markersize=3,
                 color=style.OKABE_ITO[0], label="paco extend")
-        end = max([*steps, ext.budget])
-        ref = [p for p in references.get(stage.task, []) if p[0] <= end]
-        if ref:
-            ax.plot([p[0] for p in ref], [100 * p[1] for p in ref], linestyle="--", marker=".",
-                    color=style.OKABE_ITO[1], label="from scratch")
-        if stage.growth_start is not None:
-            ax.axvline(stage.growth_start, color=style.OKABE_ITO[3], linestyle=":",
-                       label=f"Φ grew (K {stage.num_groups_before} → {stage.num_groups_after})")
-        ax.set_ylim(-5, 105)
-        ax.set_xlabel("learning env steps in the stage")
-        ax.set_ylabel("success (%)")
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: style.format_steps(x)))
-        ax.grid(alpha=0.3)
-        ax.set_title(short_name(stage.task))
-        ax.legend(loc="best", frameon=False, fontsize="small")
+        _draw_reference(ax, references.get(stage.task, []), max([*steps, ext.budget]))
+        if stage.growth is not None:
+            ax.axvline(growth_start(stage), color=style.OKABE_ITO[3], linestyle=":",
+                       label=f"Φ grew (K {stage.k_before} → {stage.k_after})")
+        _finish_panel(ax, stage.task)
     fig.suptitle(f"New tasks: success while learning ({ext.name}, {ext.method})")
     return style.save(fig, stem)
+
+
+def growth_start(stage: StageRecord) -> int:
+    """The learning env steps in the stage at which Φ grew (or fine-tuning began): where the
+    search ended."""
+    return stage.search.steps
+
+
+def _draw_reference(ax: plt.Axes, reference: Curve, end: float) -> None:
+    """A task's from-scratch curve, dashed, up to ``end`` env steps (none: nothing drawn)."""
+    ref = [p for p in reference if p[0] <= end]
+    if ref:
+        ax.plot([p[0] for p in ref], [100 * p[1] for p in ref], linestyle="--", marker=".",
+                color=style.OKABE_ITO[1], label="from scratch")
+
+
+def _finish_panel(ax: plt.Axes, task: str) -> None:
+    """Axes, grid, title and legend of a new task's success panel."""
+    ax.set_ylim(-5, 105)
+    ax.set_xlabel("learning env steps in the stage")
+    ax.set_ylabel("success (%)")
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: style.format_steps(x)))
+    ax.grid(alpha=0.3)
+    ax.set_title(short_name(task))
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", frameon=False, fontsize="small")
 
 
 def task_metrics(ext: Extension, references: dict[str, Curve]) -> pd.DataFrame:
@@ -155,13 +172,13 @@ def _success_rows(ext: Extension) -> list[list[float | None]]:
     return [[None if np.isnan(v) else float(v) for v in row] for row in ext.success]
 
 
-def _transfer(stage: Stage, reference: Curve | None, budget: int) -> dict[str, object]:
+def _transfer(stage: StageRecord, reference: Curve | None, budget: int) -> dict[str, object]:
     if reference is None or budget <= 0:
-        return {"forward_transfer": stage.forward_transfer,
-                "transfer_against": "paco extend --reference" if stage.forward_transfer is not None
-                else ""}
+        measured = stage.transfer.value if stage.transfer else None
+        return {"forward_transfer": measured,
+                "transfer_against": "paco extend --reference" if measured is not None else ""}
     try:
-        return {"forward_transfer": forward_transfer(list(stage.curve), reference, budget),
+        return {"forward_transfer": forward_transfer(stage.curve, reference, budget),
                 "transfer_against": "--runs"}
     except ValueError as e:
         print(f"note: {stage.task}: no forward transfer against --runs: {e}", file=sys.stderr)
@@ -171,9 +188,9 @@ def _transfer(stage: Stage, reference: Curve | None, budget: int) -> dict[str, o
 def parameters(ext: Extension) -> pd.DataFrame:
     """K and the policies' floats (Φ and W) of the base and after each stage: PaCo's price."""
     return pd.DataFrame(
-        [{"report": ext.name, "after_stage": "base", "k": ext.stages[0].num_groups_before,
+        [{"report": ext.name, "after_stage": "base", "k": ext.stages[0].k_before,
           "policy_floats": ext.base_policy_floats}]
-        + [{"report": ext.name, "after_stage": s.task, "k": s.num_groups_after,
+        + [{"report": ext.name, "after_stage": s.task, "k": s.k_after,
             "policy_floats": s.policy_floats} for s in ext.stages])
 
 
@@ -213,7 +230,7 @@ def summary(ext: Extension, tasks: pd.DataFrame) -> dict[str, object]:
     seq = sequence_metrics(ext.tasks, ext.stage_labels, _success_rows(ext))
     return {"average_success": seq["average_success"], "mean_forgetting": seq["mean_forgetting"],
             "mean_forward_transfer": float(np.mean(fts)) if fts else None,
-            "k": ext.stages[-1].num_groups_after, "policy_floats": ext.stages[-1].policy_floats}
+            "k": ext.stages[-1].k_after, "policy_floats": ext.stages[-1].policy_floats}
 
 
 def metrics(ext: Extension, references: dict[str, Curve], stem: Path) -> list[Path]:
@@ -252,6 +269,13 @@ def compare(exts: list[Extension], out: Path,
     sequence): ``comparison_forgetting.{png,pdf}``, ``comparison_new_tasks.{png,pdf}`` (each
     new task's curve per report, beside its reference) and ``comparison.{md,csv}``."""
     references = references or {}
+    return [*_compare_forgetting(exts, out / "comparison_forgetting"),
+            *_compare_new_tasks(exts, references, out / "comparison_new_tasks"),
+            *_comparison_table(exts, references, out)]
+
+
+def _compare_forgetting(exts: list[Extension], stem: Path) -> list[Path]:
+    """The reports' forgetting matrices in one figure, one panel each."""
     fig, axes = style.new_panels(len(exts), 1.8 + 0.8 * max(len(e.tasks) for e in exts),
                                  1.6 + 0.45 * max(len(e.stage_labels) for e in exts),
                                  columns=len(exts))
@@ -260,8 +284,13 @@ def compare(exts: list[Extension], out: Path,
         ax.set_title(f"{ext.name} ({ext.method})")
     fig.colorbar(image, ax=axes, shrink=0.8, label="success (%)")
     fig.suptitle("Forgetting matrices: success (%) on each task after each stage")
-    paths = style.save(fig, out / "comparison_forgetting")
+    return style.save(fig, stem)
 
+
+def _compare_new_tasks(exts: list[Extension], references: dict[str, Curve],
+                       stem: Path) -> list[Path]:
+    """One panel per new task: its curve in each report that learned it, beside its
+    reference over the largest budget."""
     tasks = list(dict.fromkeys(s.task for e in exts for s in e.stages))
     fig, axes = style.new_panels(len(tasks), 4.2, 3.0, columns=3)
     budget = max(e.budget for e in exts)
@@ -273,21 +302,16 @@ def compare(exts: list[Extension], out: Path,
                 ax.plot([p[0] for p in stage.curve], [100 * p[1] for p in stage.curve],
                         marker="o", markersize=3, color=colours[i % len(colours)],
                         label=f"{ext.name} ({ext.method})")
-        ref = [p for p in references.get(task, []) if p[0] <= budget]
-        if ref:
-            ax.plot([p[0] for p in ref], [100 * p[1] for p in ref], linestyle="--", marker=".",
-                    color=style.OKABE_ITO[1], label="from scratch")
-        ax.set_ylim(-5, 105)
-        ax.set_xlabel("learning env steps in the stage")
-        ax.set_ylabel("success (%)")
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: style.format_steps(x)))
-        ax.grid(alpha=0.3)
-        ax.set_title(short_name(task))
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="best", frameon=False, fontsize="small")
+        _draw_reference(ax, references.get(task, []), budget)
+        _finish_panel(ax, task)
     fig.suptitle("New tasks: success while learning, per report")
-    paths += style.save(fig, out / "comparison_new_tasks")
+    return style.save(fig, stem)
 
+
+def _comparison_table(exts: list[Extension], references: dict[str, Curve],
+                      out: Path) -> list[Path]:
+    """``comparison.md`` (each report's headline numbers, then forgetting and forward
+    transfer per task) and ``comparison.csv`` (every report's per-task table)."""
     per_task = [task_metrics(e, references) for e in exts]
     heads = [summary(e, t) for e, t in zip(exts, per_task, strict=True)]
     names = [f"{e.name} ({e.method})" for e in exts]
@@ -308,4 +332,4 @@ def compare(exts: list[Extension], out: Path,
     md, csv = out / "comparison.md", out / "comparison.csv"
     md.write_text("\n".join(lines) + "\n")
     pd.concat(per_task, ignore_index=True).to_csv(csv, index=False)
-    return [*paths, md, csv]
+    return [md, csv]

@@ -11,6 +11,7 @@ import hashlib
 import json
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from continual.record import format_version
+from continual.record import ExtensionRecord, ForgettingMatrix, StageRecord, format_version
 from paco.bases import default_checkpoint, resolve_checkpoint
 from paco.config import TrainConfig, from_dict, variant_name
 from paco.envs import BENCHMARKS, short_name
@@ -227,7 +228,7 @@ class Checkpoint:
         """The columns of W (groups of Φ) that ``paco extend`` added, found from the
         ``extension.json`` beside the checkpoint; empty for a trained run."""
         k = self.composition.shape[1]
-        return range(self.extensions[-1].stages[0].num_groups_before if self.extensions else k, k)
+        return range(self.extensions[-1].stages[0].k_before if self.extensions else k, k)
 
     @property
     def new_tasks(self) -> list[str]:
@@ -266,48 +267,51 @@ def load_checkpoints(paths: list[Path], best: bool = False) -> list[Checkpoint]:
 
 
 @dataclass(frozen=True)
-class Stage:
-    """One ``paco extend`` stage: the new task and what happened to Φ."""
-
-    task: str
-    decision: str
-    num_groups_before: int
-    num_groups_after: int
-    curve: tuple[tuple[int, float], ...] = ()
-    """The new task's success against the stage's learning env steps: the search's points,
-    then the growth's."""
-    growth_start: int | None = None
-    """The learning env steps at which Φ grew (the search's steps); None if it did not."""
-    policy_floats: int | None = None
-    """Floats of all tasks' policies (Φ and W) after the stage; None if the report predates it."""
-    forward_transfer: float | None = None
-    """The stage's forward transfer as ``paco extend`` measured it (None without a reference)."""
-
-
-@dataclass(frozen=True)
 class Extension:
-    """A ``paco extend`` report: its stages and the forgetting matrix (stages × tasks)."""
+    """A ``paco extend`` report as the analyses use it: its record (`continual.record`), and
+    the forgetting matrix as an array (stages × tasks)."""
 
     path: Path
-    stages: list[Stage]
-    tasks: list[str]
-    stage_labels: list[str]
+    record: ExtensionRecord
     success: np.ndarray
     """Success (fraction) on task j after stage i; NaN where it was not measured."""
-    base_checkpoint: Path | None
-    """The checkpoint that was extended, as the report names it (None if it does not)."""
-    budget: int = 0
+    budget: int
     """Learning env steps a stage may use (search + growth), over which forward transfer is
     measured; 0 if the report does not say."""
-    method: str = "paco"
-    """``paco`` or ``finetune`` (``paco extend --method``)."""
-    base_policy_floats: int | None = None
-    """Floats of the base's policies (Φ and W); None if the report predates it."""
 
     @property
     def name(self) -> str:
         """The run folder the report is in, which names it in tables and titles."""
         return self.path.parent.name
+
+    @property
+    def stages(self) -> tuple[StageRecord, ...]:
+        return self.record.stages
+
+    @property
+    def tasks(self) -> list[str]:
+        """Every task, in the forgetting matrix's column order."""
+        return list(self.record.forgetting_matrix.tasks)
+
+    @property
+    def stage_labels(self) -> list[str]:
+        """The forgetting matrix's rows: ``base``, then each stage's task."""
+        return list(self.record.forgetting_matrix.stages)
+
+    @property
+    def base_checkpoint(self) -> Path:
+        """The checkpoint that was extended, found as the report names it."""
+        return recorded_path(self.record.base_checkpoint)
+
+    @property
+    def method(self) -> str:
+        """``paco`` or ``finetune`` (``paco extend --method``)."""
+        return str(self.record.options.get("method", "paco"))
+
+    @property
+    def base_policy_floats(self) -> int | None:
+        """Floats of the base's policies (Φ and W); None if the report predates it."""
+        return self.record.base_policy_floats
 
 
 def find_extension(path: Path) -> Path:
@@ -327,39 +331,27 @@ def find_extension(path: Path) -> Path:
 
 
 def load_extension(path: Path) -> Extension:
-    """Read an extension report of a format `continual.record` reads (a newer one is refused):
-    only the keys the analyses use are needed, and a missing one is an error that names it."""
+    """Read an extension report through `continual.record` (formats 1 and 2; a newer one is
+    refused); a missing key is an error that names it and the part it is missing from."""
     file = find_extension(path)
-    try:
-        data = json.loads(file.read_text())
-    except json.JSONDecodeError as e:
-        raise PacoError(f"{file} is not valid JSON: {e}") from None
-    format_version(data, str(file))
-    if not isinstance(data.get("stages"), list) or not data["stages"]:
-        raise PacoError(f"{file} has no 'stages' list")
-    stages = [_stage(file, i, s) for i, s in enumerate(data["stages"])]
-    tasks, labels, success = _matrix(file, _need(file, data, "forgetting_matrix", "the report"))
+    record = _record(file)
+    success = _success(file, record.forgetting_matrix)
     if np.nanmax(np.append(success, 0.0)) > 1.0 or np.nanmin(np.append(success, 0.0)) < 0.0:
         raise PacoError(f"{file}: success values must be fractions in [0, 1]")
-    base = data.get("base_checkpoint")
-    options = data.get("options") if isinstance(data.get("options"), dict) else {}
+    options = record.options
     try:
         budget = int(options.get("search_steps", 0)) + (
             int(options.get("grow_steps", 0)) if options.get("grow_groups", 1) else 0)
-        floats = None if data.get("base_policy_floats") is None else int(data["base_policy_floats"])
     except (TypeError, ValueError):
-        raise PacoError(f"{file}: options.search_steps, grow_steps and base_policy_floats must "
-                        "be numbers") from None
-    return Extension(file, stages, tasks, labels, success,
-                     recorded_path(base) if isinstance(base, str) else None, budget,
-                     method=str(options.get("method", "paco")), base_policy_floats=floats)
+        raise PacoError(f"{file}: options.search_steps and grow_steps must be numbers") from None
+    return Extension(file, record, success, budget)
 
 
 def trained_groups(run_dir: Path) -> int | None:
     """K of the trained run that the ``paco extend`` reports in ``run_dir`` grew from; None
     for a run folder without a report."""
     chain = extension_chain(run_dir)
-    return chain[-1].stages[0].num_groups_before if chain else None
+    return chain[-1].stages[0].k_before if chain else None
 
 
 def extension_chain(run_dir: Path) -> list[Extension]:
@@ -377,8 +369,6 @@ def extension_chain(run_dir: Path) -> list[Extension]:
         ext = load_extension(file)
         chain.append(ext)
         base = ext.base_checkpoint
-        if base is None:
-            break
         if not base.exists():
             print(f"note: {file} extends {base}, which is gone; groups it may have grown "
                   "are not marked", file=sys.stderr)
@@ -387,51 +377,51 @@ def extension_chain(run_dir: Path) -> list[Extension]:
     return chain
 
 
-def _need(file: Path, obj: Any, key: str, where: str) -> Any:
+def _record(file: Path) -> ExtensionRecord:
+    """The report's record. Its stages and forgetting matrix are read one by one first, so
+    that a key missing there is named with the part it is missing from (``stages[1]``)."""
+    try:
+        data = json.loads(file.read_text())
+    except json.JSONDecodeError as e:
+        raise PacoError(f"{file} is not valid JSON: {e}") from None
+    format_version(data, str(file))
+    if not isinstance(data.get("stages"), list) or not data["stages"]:
+        raise PacoError(f"{file} has no 'stages' list")
+    for i, stage in enumerate(data["stages"]):
+        _read_part(file, f"stages[{i}]", StageRecord.from_json, stage)
+    _read_part(file, "forgetting_matrix", ForgettingMatrix.from_json,
+               _need(file, data, "forgetting_matrix", "the report"))
+    return ExtensionRecord.from_json(data, str(file))
+
+
+def _need(file: Path, obj: dict[str, Any], key: str, where: str) -> Any:
     """``obj[key]``; missing, it is an error naming the key and where."""
-    if isinstance(obj, dict) and key in obj:
+    if key in obj:
         return obj[key]
     raise PacoError(f"{file}: {where} has no '{key}'")
 
 
-def _stage(file: Path, i: int, s: Any) -> Stage:
-    where = f"stages[{i}]"
+def _read_part(file: Path, where: str, read: Callable[[Any], object], part: Any) -> None:
+    """Read one part of a report with ``read``; a missing key or a value of the wrong type
+    is an error naming ``where``."""
     try:
-        search = s.get("search") or {}
-        growth = s.get("growth") or {}
-        points = [*search.get("curve", []), *growth.get("curve", [])]
-        return Stage(
-            task=str(_need(file, s, "task", where)),
-            decision=str(_need(file, s, "decision", where)),
-            num_groups_before=int(_need(file, s, "k_before", where)),
-            num_groups_after=int(_need(file, s, "k_after", where)),
-            curve=tuple((int(p["steps"]), float(p["success"])) for p in points),
-            growth_start=int(search.get("steps", 0)) if growth else None,
-            policy_floats=None if s.get("policy_floats") is None else int(s["policy_floats"]),
-            forward_transfer=(None if s.get("forward_transfer") is None
-                              else float(s["forward_transfer"])),
-        )
-    except (TypeError, ValueError, KeyError, AttributeError) as e:
+        read(part)
+    except KeyError as e:
+        raise PacoError(f"{file}: {where} has no {e}") from None
+    except (TypeError, ValueError, AttributeError) as e:
         raise PacoError(f"{file}: {where} has a value of the wrong type ({e})") from None
 
 
-def _fraction(value: Any) -> float:
-    return math.nan if value is None else float(value)
-
-
-def _matrix(file: Path, fm: Any) -> tuple[list[str], list[str], np.ndarray]:
-    tasks = [str(t) for t in _need(file, fm, "tasks", "forgetting_matrix")]
-    labels = [str(s) for s in _need(file, fm, "stages", "forgetting_matrix")]
-    rows = _need(file, fm, "success", "forgetting_matrix")
-    try:
-        success = np.array([[_fraction(v) for v in row] for row in rows], dtype=float)
-    except (TypeError, ValueError):
-        raise PacoError(f"{file}: forgetting_matrix.success must be a list of lists of numbers") from None
-    if success.shape != (len(labels), len(tasks)):
-        raise PacoError(f"{file}: forgetting_matrix.success is {success.shape[0]}×"
-                        f"{success.shape[1] if success.ndim == 2 else 0}, expected "
-                        f"{len(labels)} stages × {len(tasks)} tasks")
-    return tasks, labels, success
+def _success(file: Path, matrix: ForgettingMatrix) -> np.ndarray:
+    """The matrix's success as a stages × tasks array, NaN where a task was not yet learned."""
+    shape = (len(matrix.stages), len(matrix.tasks))
+    widths = sorted({len(row) for row in matrix.success})
+    if len(matrix.success) != shape[0] or widths not in ([], [shape[1]]):
+        raise PacoError(f"{file}: forgetting_matrix.success has {len(matrix.success)} rows of "
+                        f"{' or '.join(map(str, widths)) or 0} values, expected {shape[0]} stages "
+                        f"× {shape[1]} tasks")
+    values = [[math.nan if v is None else v for v in row] for row in matrix.success]
+    return np.array(values, dtype=float).reshape(shape)
 
 
 DATA_DIR = Path(__file__).parent / "data"

@@ -24,6 +24,7 @@ from typing import Any
 
 from analysis.benchmark import Side, Summary, summarize
 from analysis.intervals import iqm_ci, mean_ci
+from continual.record import ExtensionRecord, SequenceMetrics, StageRecord, read_record
 from continual.report import Curve, forward_transfer, mean_curve, reference_curve, steps_to
 from paco.envs import short_name
 from paco.errors import PacoError
@@ -87,6 +88,10 @@ class Records:
         except (OSError, ValueError) as e:
             raise PacoError(f"record {rel} is not readable JSON: {e}") from None
 
+    def extension(self, rel: str) -> ExtensionRecord:
+        """The ``extension.json`` at ``rel`` as `continual.record` reads it."""
+        return read_record(self.path(rel))
+
     def rows(self, rel: str) -> list[dict[str, str]]:
         with open(self.path(rel), newline="") as f:
             return list(csv.DictReader(f))
@@ -139,6 +144,12 @@ def _curve_text(curve: Curve) -> str:
     return " ".join(f"{y:.1f}" for _, y in curve)
 
 
+def _after_zero(stage: StageRecord) -> str:
+    """The stage's success at each evaluated step after 0, one value a step: where search and
+    growth both evaluated one, growth's (`StageRecord.curve` puts it last)."""
+    return _curve_text(sorted(dict(p for p in stage.curve if p[0] > 0).items()))
+
+
 # ---------------------------------------------------------------- run records
 
 @dataclass(frozen=True)
@@ -147,21 +158,30 @@ class ExtensionRun:
 
     name: str
     recipe: str
-    task: str
-    seed: int
-    stage: dict[str, Any]
-    options: dict[str, Any]
+    record: ExtensionRecord
     commit: str
 
     @property
+    def stage(self) -> StageRecord:
+        return self.record.stages[0]
+
+    @property
+    def task(self) -> str:
+        return self.stage.task
+
+    @property
+    def seed(self) -> int:
+        return int(self.record.options["seed"])
+
+    @property
     def curve(self) -> Curve:
-        """Search then growth, in that order (a step both evaluated appears twice)."""
-        growth = self.stage["growth"]["curve"] if self.stage["growth"] else []
-        return [(float(p["steps"]), float(p["success"])) for p in self.stage["search"]["curve"] + growth]
+        """Search then growth (`StageRecord.curve`: where both evaluated a step, growth's last)."""
+        return self.stage.curve
 
     @property
     def budget(self) -> int:
-        return int(self.options["search_steps"]) + int(self.options["grow_steps"])
+        options = self.record.options
+        return int(options["search_steps"]) + int(options["grow_steps"])
 
 
 def extension_runs(rec: Records, rel: str) -> list[ExtensionRun]:
@@ -172,14 +192,12 @@ def extension_runs(rec: Records, rel: str) -> list[ExtensionRun]:
         if folder.name.startswith("ref-"):
             continue
         base = f"{rel}/{folder.name}"
-        record = rec.json(f"{base}/extension.json")
-        stage, options = record["stages"][0], record["options"]
-        suffix = f"-{stage['task']}-s{options['seed']}"
+        record = rec.extension(f"{base}/extension.json")
+        suffix = f"-{record.stages[0].task}-s{record.options['seed']}"
         if not folder.name.endswith(suffix):
             raise PacoError(f"record {base} is not named RECIPE{suffix}")
         commit = rec.json(f"{base}/config.json")["versions"].get("paco_commit", "")
-        runs.append(ExtensionRun(folder.name, folder.name.removesuffix(suffix), stage["task"],
-                                 int(options["seed"]), stage, options, commit))
+        runs.append(ExtensionRun(folder.name, folder.name.removesuffix(suffix), record, commit))
     return runs
 
 
@@ -345,13 +363,13 @@ def build_study_setup(rec: Records, rel: str) -> str:
     first = runs[0]
     config = rec.json(f"{rel}/{first.name}/config.json")
     base = _from_repo(str(config.get("extended_from", "?")))
-    episodes = first.stage["episodes"]
-    distinct = first.stage.get("distinct_episodes", "?")
+    episodes, options = first.stage.episodes, first.record.options
+    distinct = "?" if first.stage.distinct_episodes is None else first.stage.distinct_episodes
     items = [
         f"base: `{base}`",
         "new tasks: " + ", ".join(short_name(t) for t in refs),
-        f"budget: {_k(first.budget)} env steps per task (search ≤ {_k(first.options['search_steps'])}, "
-        f"then growth), evaluated every {_k(first.options['eval_every'])}",
+        f"budget: {_k(first.budget)} env steps per task (search ≤ {_k(options['search_steps'])}, "
+        f"then growth), evaluated every {_k(options['eval_every'])}",
         f"evaluation: {episodes} episodes per point ({distinct} distinct)",
         "recipes: " + ", ".join(f"`{r}` (extension seeds {_seeds(runs, r)})"
                                 for r in sorted({x.recipe for x in runs})),
@@ -369,13 +387,12 @@ def build_extension_runs(rec: Records, rel: str) -> str:
     rows = []
     for r in sorted(runs, key=lambda x: (x.task, x.recipe, x.seed)):
         s = r.stage
-        chosen = next(c for c in s["search"]["candidates"] if c["chosen"])
-        acting = sorted({x: y for x, y in r.curve if x > 0}.items())  # where both evaluated: growth
-        learned = "none: held by a candidate" if r.stage["steps"] == 0 else _curve_text(acting)
-        rows.append([f"`{r.name}`", s["decision"], f"{s['k_before']} → {s['k_after']}",
-                     f"{chosen['name']} ({chosen['success']:.1f})", _k(s["search"]["steps"]),
+        chosen = next(c for c in s.search.candidates if c.chosen)
+        learned = "none: held by a candidate" if s.steps == 0 else _after_zero(s)
+        rows.append([f"`{r.name}`", s.decision, f"{s.k_before} → {s.k_after}",
+                     f"{chosen.name} ({chosen.success:.1f})", _k(s.search.steps),
                      learned, _k(steps_to(r.curve, THRESHOLD)), _f(ft(r, refs[r.task])),
-                     f"{s['old_tasks']['max_abs_action_diff']:g}"])
+                     f"{s.old_tasks.max_abs_action_diff:g}"])
     head = ["run", "decision", "K", "best candidate (success)", "search steps",
             "success at each evaluation after step 0", f"first ≥ {THRESHOLD:g}", "FT",
             "max \\|Δaction\\| on old tasks"]
@@ -426,11 +443,28 @@ def build_recipe_summary(rec: Records, rel: str) -> str:
 CPU5 = ("cpu5-paco", "cpu5-finetune")
 
 
+def _cpu5_report(name: str) -> str:
+    return f"results/continual/{name}/extension.json"
+
+
+def _cpu5_records(rec: Records) -> dict[str, ExtensionRecord]:
+    """Both sequences' reports, by run folder name."""
+    return {name: rec.extension(_cpu5_report(name)) for name in CPU5}
+
+
+def _metrics(record: ExtensionRecord, rel: str) -> SequenceMetrics:
+    """A sequence's Continual World metrics; a report from before they were recorded is an
+    error naming it."""
+    if record.metrics is None:
+        raise PacoError(f"record {rel} has no metrics (written before paco extend recorded them)")
+    return record.metrics
+
+
 def build_cpu5_summary(rec: Records) -> str:
     """The sequence's Continual World metrics per method, from each report and the
     comparison's per-task rows (forward transfer as computed against the references then)."""
     rows = rec.rows("results/continual/comparison.csv")
-    records = {name: rec.json(f"results/continual/{name}/extension.json") for name in CPU5}
+    records = _cpu5_records(rec)
     tasks = list(dict.fromkeys(r["task"] for r in rows))
 
     def value(name: str, task: str, column: str) -> str:
@@ -441,19 +475,19 @@ def build_cpu5_summary(rec: Records) -> str:
         fts = [float(r["forward_transfer"]) for r in rows if r["report"] == name and r["forward_transfer"]]
         return sum(fts) / len(fts)
 
-    metrics = {n: records[n]["metrics"] for n in CPU5}
-    last = {n: records[n]["stages"][-1] for n in CPU5}
-    table = [["average success after the last stage", *(_f(metrics[n]["average_success"]) for n in CPU5)],
-             ["mean forgetting", *(_f(metrics[n]["mean_forgetting"]) for n in CPU5)],
+    metrics = {n: _metrics(records[n], _cpu5_report(n)) for n in CPU5}
+    last = {n: records[n].stages[-1] for n in CPU5}
+    table = [["average success after the last stage", *(_f(metrics[n].average_success) for n in CPU5)],
+             ["mean forgetting", *(_f(metrics[n].mean_forgetting) for n in CPU5)],
              ["mean forward transfer over the new tasks", *(_f(mean_ft(n)) for n in CPU5)],
-             ["K after the last stage", *(str(last[n]["k_after"]) for n in CPU5)],
-             ["policy floats after the last stage", *(f"{last[n]['policy_floats']:,}" for n in CPU5)]]
+             ["K after the last stage", *(str(last[n].k_after) for n in CPU5)],
+             ["policy floats after the last stage", *(f"{last[n].policy_floats:,}" for n in CPU5)]]
     for task in tasks:
         table.append([f"forgetting: {short_name(task)}", *(value(n, task, "forgetting") for n in CPU5)])
         if any(value(n, task, "forward_transfer") for n in CPU5):
             table.append([f"forward transfer: {short_name(task)}",
                           *(value(n, task, "forward_transfer") for n in CPU5)])
-    methods = [f"`{n}` ({records[n]['options']['method']})" for n in CPU5]
+    methods = [f"`{n}` ({records[n].options['method']})" for n in CPU5]
     return "\n".join(_table(["metric", *methods], table))
 
 
@@ -461,17 +495,13 @@ def build_cpu5_stages(rec: Records) -> str:
     """Each stage of both sequences: decision, K, the new task's curve, its success after the
     stage, the old tasks' largest action change, and wall time."""
     rows = []
-    for name in CPU5:
-        record = rec.json(f"results/continual/{name}/extension.json")
-        for s in record["stages"]:
-            curve = [(float(p["steps"]), float(p["success"]))
-                     for p in s["search"]["curve"] + (s["growth"]["curve"] if s["growth"] else [])]
-            later = _curve_text(sorted({x: y for x, y in curve if x > 0}.items()))  # growth's point wins
-            later = later or "none: held by a candidate"
-            rows.append([record["options"]["method"], short_name(s["task"]), s["decision"],
-                         f"{s['k_before']} → {s['k_after']}", _f(curve[0][1], 1), later,
-                         _k(steps_to(curve, THRESHOLD)), _f(s["success"]),
-                         f"{s['old_tasks']['max_abs_action_diff']:.3g}", f"{s['wall_time_s'] / 60:.1f} min"])
+    for record in _cpu5_records(rec).values():
+        for s in record.stages:
+            rows.append([record.options["method"], short_name(s.task), s.decision,
+                         f"{s.k_before} → {s.k_after}", _f(s.curve[0][1], 1),
+                         _after_zero(s) or "none: held by a candidate",
+                         _k(steps_to(s.curve, THRESHOLD)), _f(s.success),
+                         f"{s.old_tasks.max_abs_action_diff:.3g}", f"{s.wall_time_s / 60:.1f} min"])
     head = ["method", "stage", "decision", "K", "success at 0", "success at each evaluation after 0",
             f"first ≥ {THRESHOLD:g}", "success after the stage", "max \\|Δaction\\| on old tasks",
             "wall time"]
@@ -480,18 +510,17 @@ def build_cpu5_stages(rec: Records) -> str:
 
 def build_cpu5_setup(rec: Records) -> str:
     """The sequence's setting, from its reports."""
-    record = rec.json("results/continual/cpu5-paco/extension.json")
-    o = record["options"]
-    first = record["stages"][0]
-    base_tasks = ", ".join(short_name(t) for t in record["base_tasks"])
-    items = [f"base: `{_from_repo(record['base_checkpoint'])}` ({base_tasks})",
-             "stages, in order: " + ", ".join(short_name(t) for t in record["new_tasks"]),
+    records = _cpu5_records(rec)
+    record = records["cpu5-paco"]
+    o = record.options
+    base_tasks = ", ".join(short_name(t) for t in record.base_tasks)
+    items = [f"base: `{_from_repo(record.base_checkpoint)}` ({base_tasks})",
+             "stages, in order: " + ", ".join(short_name(t) for t in record.new_tasks),
              f"each stage: {_k(o['search_steps'] + o['grow_steps'])} env steps "
              f"(search ≤ {_k(o['search_steps'])}), "
-             f"evaluated every {_k(o['eval_every'])} on {first['episodes']} episodes "
-             f"({record['eval_distinct_episodes']} distinct)",
-             "seed per method: " + ", ".join(
-                 f"{n} {rec.json(f'results/continual/{n}/extension.json')['options']['seed']}" for n in CPU5)]
+             f"evaluated every {_k(o['eval_every'])} on {record.stages[0].episodes} episodes "
+             f"({record.eval_distinct_episodes} distinct)",
+             "seed per method: " + ", ".join(f"{n} {records[n].options['seed']}" for n in CPU5)]
     return "\n".join(f"- {item}" for item in items)
 
 

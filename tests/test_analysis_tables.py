@@ -10,6 +10,7 @@ import csv
 import json
 import shutil
 import statistics
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,8 @@ from sklearn.decomposition import PCA
 from test_analysis import analyze, check_file, one_line_error
 
 from analysis.loader import DATA_DIR
+from continual.record import CurvePoint, ExtensionRecord, ForgettingMatrix, SequenceMetrics, read_record
+from continual.report import sequence_metrics
 from paco.config import VARIANTS, AgentConfig, EnvConfig, TrainConfig, to_dict
 from paco.envs import BENCHMARKS
 
@@ -276,30 +279,59 @@ def test_paper_writes_every_file_with_the_csv_numbers(tmp_path, monkeypatch, cap
         assert np.allclose(coords[column], sign * expected_coords[:, i])
 
 
-# Shaped like the reports ``paco extend`` writes (K as k_before / k_after, a "base" row first).
-EXTENSION = {
-    "stages": [
-        {"task": "drawer-close-v3", "decision": "subspace", "success": 0.9, "k_before": 3,
-         "k_after": 3, "old_tasks": {"success_after": {"reach-v3": 1.0, "door-open-v3": 0.8}}},
-        {"task": "window-open-v3", "decision": "grown", "success": 0.7, "k_before": 3,
-         "k_after": 4},
-        {"task": "button-press-v3", "decision": "subspace-below-threshold", "success": 0.2,
-         "k_before": 4, "k_after": 4},
-    ],
-    "forgetting_matrix": {
-        "tasks": ["reach-v3", "door-open-v3", "drawer-close-v3", "window-open-v3",
-                  "button-press-v3"],
-        "stages": ["base", "drawer-close-v3", "window-open-v3", "button-press-v3"],
-        "success": [[1.0, 0.8, None, None, None], [1.0, 0.8, 0.9, None, None],
-                    [0.9, 0.8, 0.6, 0.7, None], [0.9, 0.8, 0.6, 0.7, 0.2]],
-    },
-}
+TEMPLATE = Path(__file__).resolve().parents[1] / "results" / "continual" / "cpu5-paco" / "extension.json"
+"""A committed ``paco extend`` report (PaCo on the cpu5 sequence): its first stage was solved in
+the subspace, its second grew Φ."""
+BASE_TASKS = ("reach-v3", "door-open-v3")
+STAGES = (("drawer-close-v3", "subspace", 3, 3), ("window-open-v3", "grown", 3, 4),
+          ("button-press-v3", "subspace-below-threshold", 4, 4))
+"""Each stage's task, decision and K before and after it."""
+SUCCESS = ((1.0, 0.8, None, None, None), (1.0, 0.8, 0.9, None, None),
+           (0.9, 0.8, 0.6, 0.7, None), (0.9, 0.8, 0.6, 0.7, 0.2))
+"""The forgetting matrix: every task's success after the base and after each stage."""
+
+
+def extension_report() -> dict:
+    """A complete report of STAGES on a base of BASE_TASKS, as JSON: TEMPLATE's, its stages
+    remade from its subspace stage and its grown one with the tasks, decisions, K and success
+    above (the old tasks' check and the sequence metrics to match), and no policy floats, as
+    reports before they were recorded."""
+    record = read_record(TEMPLATE)
+    tasks = (*BASE_TASKS, *(task for task, *_ in STAGES))
+    stages = []
+    for i, (task, decision, k_before, k_after) in enumerate(STAGES):
+        like = record.stages[1 if decision == "grown" else 0]
+        old = tasks[:len(BASE_TASKS) + i]
+        check = replace(like.old_tasks, success_before={t: SUCCESS[i][j] for j, t in enumerate(old)},
+                        success_after={t: SUCCESS[i + 1][j] for j, t in enumerate(old)})
+        stages.append(replace(like, task=task, decision=decision, k_before=k_before,
+                              k_after=k_after, policy_floats=None, success=SUCCESS[i + 1][len(old)],
+                              old_tasks=check))
+    labels = ("base", *tasks[len(BASE_TASKS):])
+    metrics = sequence_metrics(list(tasks), list(labels), [list(row) for row in SUCCESS])
+    return replace(record, base_tasks=BASE_TASKS, base_policy_floats=None,
+                   new_tasks=labels[1:], stages=tuple(stages),
+                   forgetting_matrix=ForgettingMatrix(tasks, labels, SUCCESS),
+                   metrics=SequenceMetrics(**metrics)).to_json()
+
+
+def write_report(folder: Path, report: dict) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "extension.json").write_text(json.dumps(report))
+    return folder
+
+
+def test_the_fixture_is_a_complete_report_its_record_writes_back():
+    report = extension_report()
+    assert ExtensionRecord.from_json(report).to_json() == report
+    assert [s["success"] for s in report["stages"]] == [0.9, 0.7, 0.2]
+    assert report["stages"][2]["old_tasks"]["success_after"] == {
+        "reach-v3": 0.9, "door-open-v3": 0.8, "drawer-close-v3": 0.6, "window-open-v3": 0.7}
 
 
 def test_continual_views(tmp_path, capsys):
-    run = tmp_path / "extended"
-    (run / "checkpoints").mkdir(parents=True)
-    (run / "extension.json").write_text(json.dumps(EXTENSION))
+    run = write_report(tmp_path / "extended", extension_report())
+    (run / "checkpoints").mkdir()
     rc, printed, _ = analyze(capsys, "--continual", str(run / "checkpoints"))
     assert rc == 0
     names = [Path(p).name for p in printed]
@@ -340,15 +372,13 @@ def test_two_reports_side_by_side(tmp_path, capsys):
     figure, and a table of both methods' metrics."""
     runs = {}
     for name, method, drop in (("seq-paco", "paco", 0.0), ("seq-finetune", "finetune", 0.5)):
-        report = json.loads(json.dumps(EXTENSION))
-        report["options"] = {"method": method, "search_steps": 200, "grow_steps": 400}
+        report = extension_report()
+        report["options"] |= {"method": method, "search_steps": 200, "grow_steps": 400}
         report["base_policy_floats"] = 1000
         for i, stage in enumerate(report["stages"]):
             stage["policy_floats"] = 1000 + 300 * (stage["k_after"] - 3) + i
         report["forgetting_matrix"]["success"][-1][0] -= drop  # reach forgotten by finetune
-        runs[name] = tmp_path / name
-        runs[name].mkdir()
-        (runs[name] / "extension.json").write_text(json.dumps(report))
+        runs[name] = write_report(tmp_path / name, report)
     rc, _, err = analyze(capsys, "--continual", str(runs["seq-paco"]), str(runs["seq-finetune"]))
     one_line_error(rc, err, "2 reports are compared side by side in --out DIR")
 
@@ -367,24 +397,26 @@ def test_two_reports_side_by_side(tmp_path, capsys):
     assert table["policy floats after the last stage"]["seq-finetune (finetune)"] == "1,302"
 
 
+def point(steps: int, success: float) -> dict:
+    """One evaluation of a stage's curve as a report holds it."""
+    return CurvePoint(steps, success, 100.0 * success, (0.0, 0.0, 0.0, 1.0)).to_json()
+
+
 def test_new_task_curves_read_search_and_growth_and_draw_references_from_runs(tmp_path, capsys):
+    from analysis.continual import growth_start
     from analysis.loader import load_extension
 
-    report = json.loads(json.dumps(EXTENSION))
-    report["options"] = {"search_steps": 200, "grow_groups": 1, "grow_steps": 400}
-    report["stages"][1]["search"] = {"steps": 200, "curve": [
-        {"steps": 0, "success": 0.0}, {"steps": 200, "success": 0.1}]}
-    report["stages"][1]["growth"] = {"steps": 400, "curve": [
-        {"steps": 200, "success": 0.1}, {"steps": 600, "success": 0.7}]}
-    run = tmp_path / "extended"
-    run.mkdir()
-    (run / "extension.json").write_text(json.dumps(report))
+    report = extension_report()
+    report["options"] |= {"search_steps": 200, "grow_groups": 1, "grow_steps": 400}
+    report["stages"][1]["search"] |= {"steps": 200, "curve": [point(0, 0.0), point(200, 0.1)]}
+    report["stages"][1]["growth"] |= {"steps": 400, "curve": [point(200, 0.0), point(600, 0.7)]}
+    run = write_report(tmp_path / "extended", report)
     ext = load_extension(run)
     assert ext.budget == 600
     grown = ext.stages[1]
-    assert grown.curve == ((0, 0.0), (200, 0.1), (200, 0.1), (600, 0.7))
-    assert grown.growth_start == 200
-    assert ext.stages[0].curve == () and ext.stages[0].growth_start is None
+    assert grown.curve == [(0, 0.0), (200, 0.1), (200, 0.0), (600, 0.7)]  # growth's last at 200
+    assert grown.growth is not None and growth_start(grown) == 200
+    assert ext.stages[0].curve == [(0, 1.0)] and ext.stages[0].growth is None  # held at step 0
 
     ref = tmp_path / "scratch-window-open"  # a one-task run: window-open from scratch
     ref.mkdir()
@@ -404,8 +436,8 @@ def test_new_task_curves_read_search_and_growth_and_draw_references_from_runs(tm
         figures[name] = figure.read_bytes()
     assert figures["alone"] != figures["with-reference"]  # the reference is drawn
 
-    report["stages"][1]["growth"]["curve"][0] = {"success": 0.1}  # a point without its steps
-    (run / "extension.json").write_text(json.dumps(report))
+    report["stages"][1]["growth"]["curve"][0]["steps"] = "late"
+    write_report(run, report)
     rc, _, err = analyze(capsys, "--continual", str(run))
     one_line_error(rc, err, "stages[1] has a value of the wrong type")
 
@@ -419,10 +451,10 @@ def test_grown_groups_follow_a_chain_of_extensions(tmp_path, capsys):
         (run / "config.json").write_text("{}")
         (run / "checkpoints" / "step_000000000001.ckpt").write_bytes(b"")
     for name, base, k in (("ext1", "base", 2), ("ext2", "ext1", 4)):
-        report = json.loads(json.dumps(EXTENSION))
+        report = extension_report()
         report["stages"][0]["k_before"] = k
         report["base_checkpoint"] = str(runs[base] / "checkpoints" / "step_000000000001.ckpt")
-        (runs[name] / "extension.json").write_text(json.dumps(report))
+        write_report(runs[name], report)
     assert trained_groups(runs["base"]) is None
     assert trained_groups(runs["ext1"]) == 2
     assert trained_groups(runs["ext2"]) == 2  # ext1's groups were grown too
@@ -431,20 +463,33 @@ def test_grown_groups_follow_a_chain_of_extensions(tmp_path, capsys):
     assert "which is gone; groups it may have grown are not marked" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(("drop", "message"), [
-    ("k_after", "stages[1] has no 'k_after'"),
-    ("forgetting_matrix", "the report has no 'forgetting_matrix'"),
-    ("forgetting_matrix.success", "forgetting_matrix has no 'success'"),
+def _drop_growth_step(report: dict) -> None:
+    del report["stages"][1]["growth"]["curve"][0]["steps"]
+
+
+def _rows_of_unequal_length(report: dict) -> None:
+    report["forgetting_matrix"]["success"][1].pop()
+
+
+def _success_above_one(report: dict) -> None:
+    report["forgetting_matrix"]["success"][3][4] = 1.5
+
+
+@pytest.mark.parametrize(("spoil", "message"), [
+    (lambda r: r["stages"][1].pop("k_after"), "stages[1] has no 'k_after'"),
+    (_drop_growth_step, "stages[1] has no 'steps'"),
+    (lambda r: r.pop("forgetting_matrix"), "the report has no 'forgetting_matrix'"),
+    (lambda r: r["forgetting_matrix"].pop("success"), "forgetting_matrix has no 'success'"),
+    (lambda r: r.pop("eval_seed"), "is not a readable extension report: it has no 'eval_seed'"),
+    (lambda r: r.pop("stages"), "has no 'stages' list"),
+    (_rows_of_unequal_length, "forgetting_matrix.success has 4 rows of 4 or 5 values, expected "
+                              "4 stages × 5 tasks"),
+    (_success_above_one, "success values must be fractions in [0, 1]"),
 ])
-def test_continual_names_the_missing_key(tmp_path, capsys, drop, message):
-    report = json.loads(json.dumps(EXTENSION))
-    if drop == "k_after":
-        del report["stages"][1]["k_after"]
-    elif drop == "forgetting_matrix":
-        del report["forgetting_matrix"]
-    else:
-        del report["forgetting_matrix"]["success"]
-    (tmp_path / "extension.json").write_text(json.dumps(report))
+def test_continual_refuses_an_incomplete_report_naming_what_is_wrong(tmp_path, capsys, spoil, message):
+    report = extension_report()
+    spoil(report)
+    write_report(tmp_path, report)
     rc, _, err = analyze(capsys, "--continual", str(tmp_path))
     one_line_error(rc, err, message)
 
