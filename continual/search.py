@@ -14,6 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import cma
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -159,8 +160,6 @@ def _cmaes(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, score
            bar: tqdm, on_point: PointHook) -> None:
     """CMA-ES over w_new from the best candidate; one generation costs popsize rollouts of
     ``eval_episodes`` episodes, and no generation starts that would overrun the budget."""
-    import cma
-
     sigma0 = max(float(agent.composition.detach().std(correction=0)), 0.1)
     es = cma.CMAEvolutionStrategy(result.w.tolist(), sigma0,
                                   {"seed": opts.seed + 1, "verbose": -9})

@@ -45,6 +45,7 @@ from paco.checkpoint import (
 )
 from paco.config import EVAL_SEED
 from paco.errors import PacoError
+from paco.evaluate import distinct_episodes
 from paco.helptext import plain_text
 from paco.run_folder import DEFAULT_ROOT, atomic_write_json, copy_run_files, read_run_config
 
@@ -226,13 +227,11 @@ def ship(run_dir: Path, name: str, command: str, description: str,
     """Make (or replace) the shipped base ``name`` from ``run_dir``'s newest checkpoint, measure
     it as ``paco eval --episodes EPISODES`` does, and write its manifest. The old base, if
     any, is replaced only once the new one is complete."""
-    from paco.policy import evaluate_policy, load
+    from paco.policy import evaluate_policy, load  # paco.policy imports this module
 
     _refuse_package(SHIPPED_ROOT, "ship")
     if not name.replace("-", "").isalnum():
         raise PacoError(f"a base's name is letters, digits and dashes, not {name!r}")
-    from paco.evaluate import distinct_episodes
-
     saved = read_run_config(Path(run_dir))
     noise = saved.eval_init_noise if init_noise is None else init_noise
     if episodes > 1 and distinct_episodes(episodes, saved.env.goals, noise) == 1:

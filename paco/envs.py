@@ -1,4 +1,5 @@
-"""Meta-World 3 environments: task names, ``-v2`` aliases, vector envs with one env per task.
+"""Meta-World 3 environments: vector envs with one env per task. The task names, their ``-v2``
+aliases and the benchmarks' task lists live in `paco.task_names` and are re-exported here.
 
 Every vector env here has one sub-environment per task, in task order, so that a step yields
 one transition per task and tensors stay batched by task. Each sub-environment is the env
@@ -9,9 +10,7 @@ once per process (`task_goals`), because making them resets a fresh env about 50
 
 from __future__ import annotations
 
-import difflib
 import json
-import sys
 from collections.abc import Sequence
 from functools import lru_cache, partial
 
@@ -19,53 +18,19 @@ import gymnasium as gym
 import metaworld
 import numpy as np
 from gymnasium.wrappers import OrderEnforcing, TimeLimit
-from metaworld import env_dict
 
 from paco.config import EnvConfig
-from paco.errors import PacoError
+from paco.task_names import (  # noqa: F401 (re-exported for the modules that make envs)
+    ALL_TASKS,
+    BENCHMARKS,
+    resolve_task,
+    resolve_tasks,
+    short_name,
+    task_list,
+)
 
-ALL_TASKS: tuple[str, ...] = tuple(env_dict.ALL_V3_ENVIRONMENTS)
-BENCHMARKS: dict[str, tuple[str, ...]] = {
-    "mt10": tuple(env_dict.MT10_V3),
-    "mt50": tuple(env_dict.MT50_V3),
-}
 OBS_DIM = 39
 ACTION_DIM = 4
-
-
-def resolve_task(name: str, notify: bool = True) -> str:
-    """The Meta-World 3 name of a task; a paper ``-v2`` name maps to ``-v3`` with a notice."""
-    name = name.strip()
-    if name in ALL_TASKS:
-        return name
-    if name.endswith("-v2") and name[:-3] + "-v3" in ALL_TASKS:
-        new = name[:-3] + "-v3"
-        if notify:
-            print(f"note: {name} is the paper's Meta-World V2 name; using {new}", file=sys.stderr)
-        return new
-    close = difflib.get_close_matches(name.replace("-v2", "-v3"), ALL_TASKS, n=1, cutoff=0.5)
-    hint = f"; did you mean {close[0]}?" if close else "; see metaworld's task list"
-    raise PacoError(f"unknown task {name!r}{hint}")
-
-
-def resolve_tasks(names: Sequence[str]) -> tuple[str, ...]:
-    tasks = tuple(resolve_task(n) for n in names)
-    duplicates = sorted({t for t in tasks if tasks.count(t) > 1})
-    if duplicates:
-        raise PacoError(f"task listed twice: {', '.join(duplicates)}")
-    return tasks
-
-
-def task_list(env: EnvConfig) -> tuple[str, ...]:
-    """The run's tasks: ``env.tasks`` if given, else the benchmark's."""
-    if env.tasks:
-        return resolve_tasks(env.tasks)
-    return BENCHMARKS[env.benchmark]
-
-
-def short_name(task: str) -> str:
-    """``drawer-open-v3`` -> ``drawer-open``, for plots and tables."""
-    return task.rsplit("-v", 1)[0]
 
 
 @lru_cache(maxsize=256)

@@ -7,15 +7,12 @@ so training never changes the matplotlib backend of the process it runs in.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-from paco.envs import short_name
-
-if TYPE_CHECKING:  # matplotlib loads at the first picture, not with the trainer
-    from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
+from paco.task_names import short_name
 
 DIVERGING = "RdBu_r"
 """For signed values around 0 (compositional vectors): blue < 0 < red."""
@@ -48,9 +45,6 @@ def draw_composition(fig: Figure, ax: Axes, tasks: list[str], composition: np.nd
 
 def composition_image(tasks: list[str], composition: np.ndarray, title: str) -> np.ndarray:
     """The heatmap of W as RGB pixels (height, width, 3), uint8."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=composition_size(tasks, composition.shape[1]), dpi=100,
                  layout="constrained")
     canvas = FigureCanvasAgg(fig)

@@ -229,7 +229,7 @@ def fork_run(source: Path, run_dir: Path, overwrite: bool = False,
     ``source`` while ``source`` stays as it is. config.json records where it came from.
 
     A ``config`` whose env settings differ from ``source``'s (a new reward, see
-    `paco.train_command.REWARD_FIELDS`) goes into the copy's config.json and checkpoint, and
+    `paco.commands.train.REWARD_FIELDS`) goes into the copy's config.json and checkpoint, and
     the checkpoint leaves its replay buffer behind: its rewards were paid under the old
     reward, so the copy refills the buffer with its current policy before updating again.
     """

@@ -272,7 +272,7 @@ def test_video_unknown_task(three_task_run, capsys):
 
 
 def test_cli_module_is_cheap_to_import():
-    code = ("import sys, analysis.cli; "
+    code = ("import sys, paco.commands.analyze; "
             "print([m for m in ('matplotlib', 'pandas', 'sklearn', 'torch') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

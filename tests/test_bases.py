@@ -197,7 +197,7 @@ def test_a_long_run_is_told_its_projected_time(monkeypatch, capsys):
 
 
 def test_a_cpu_run_of_the_paper_size_says_what_fits_a_cpu():
-    from paco.train_command import cost_note
+    from paco.commands.train import cost_note
 
     note = cost_note("paper", replace(preset("paper"), device="cpu"), 10)
     assert "preset paper (10 tasks, K = 5" in note and "20,000,000 env steps" in note

@@ -7,10 +7,10 @@ import pytest
 
 from paco.checkpoint import run_checkpoints
 from paco.cli import main
+from paco.commands.train import train_config_from_args
 from paco.config import PRESETS, apply_overrides, load_toml, parse_set, preset
 from paco.envs import resolve_task
 from paco.errors import PacoError
-from paco.train_command import train_config_from_args
 
 
 def run_cli(capsys, *argv):
@@ -162,8 +162,8 @@ def test_counts_take_e_notation_and_refuse_fractions(capsys, command, flag):
 
 
 def test_count_is_exact_and_shared_by_set_and_fault_specs():
+    from paco.commands.train import parse_fault
     from paco.counts import count
-    from paco.train_command import parse_fault
 
     assert count("12345678901234567890123") == 12345678901234567890123  # beyond float's 2**53
     assert count("1.2345678901234567e16") == 12345678901234567

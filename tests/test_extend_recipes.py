@@ -7,9 +7,9 @@ import dataclasses
 
 import pytest
 
-from continual.cli import _options
 from continual.options import DEFAULT_RECIPE, RECIPES, SETTINGS, ExtendOptions, RecipeSettings
 from paco.cli import build_parser, main
+from paco.commands.extend import _options
 
 KEYS = ("search_start", "grow_init", "grow_alpha", "grow_critic", "grow_w", "search_patience")
 DOCUMENTED = {

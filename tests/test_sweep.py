@@ -11,12 +11,12 @@ from pathlib import Path
 
 import pytest
 
+from paco.commands.sweep import _train_parser
+from paco.commands.train import train_config_from_args
 from paco.config import VARIANTS, variant_name
 from paco.errors import PacoError
-from paco.sweep import _train_parser
 from paco.sweep.driver import new_sweep
 from paco.sweep.grid import RECIPES, TABLE6_POINTS, M, parse_seeds, parse_variants, plan
-from paco.train_command import train_config_from_args
 
 # Smoke-sized trials: a couple of seconds of training after the imports.
 TINY = ["--preset", "smoke", "--set", "exploration_steps=5", "--episode-length", "10",

@@ -8,24 +8,21 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+import gymnasium as gym
+import numpy as np
+import torch
+
+from paco.agent import MultiTaskSAC
 from paco.bench.common import make_agent, size_config, task_count, timed
-
-if TYPE_CHECKING:
-    import gymnasium as gym
-    import torch
-
-    from paco.agent import MultiTaskSAC
-    from paco.config import TrainConfig
+from paco.config import TrainConfig
+from paco.envs import make_vector_env, task_list
+from paco.fastpath import one_blas_thread
 
 
 def raw_vector_env(cfg: TrainConfig, seed: int) -> gym.vector.VectorEnv:
     """The same tasks through ``gym.make_vec`` (Meta-World's own vector entry point)."""
-    import gymnasium as gym
-
-    from paco.envs import task_list
-
     return gym.make_vec(
         "Meta-World/custom-mt-envs",
         vector_strategy=cfg.env.vector_strategy,
@@ -37,12 +34,6 @@ def raw_vector_env(cfg: TrainConfig, seed: int) -> gym.vector.VectorEnv:
 
 
 def bench_collect(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
-    import numpy as np
-    import torch
-
-    from paco.envs import make_vector_env, task_list
-    from paco.fastpath import one_blas_thread
-
     cfg = size_config(args.size, args.vector_strategy)
     torch.manual_seed(0)
     agents = {"trainer": make_agent(cfg, "paco", device),

@@ -14,14 +14,14 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    import torch
-    from torch import Tensor
+import torch
+from torch import Tensor
 
-    from paco.agent import MultiTaskSAC
-    from paco.config import TrainConfig
+from paco.agent import MultiTaskSAC
+from paco.config import VARIANTS, TrainConfig, preset
+from paco.envs import ACTION_DIM, OBS_DIM, task_list
 
 SIZES = {"paper": "paper", "quick": "quick", "tiny": "smoke"}
 """Bench size -> the training preset whose tasks, widths, K and batch it uses."""
@@ -34,8 +34,6 @@ BLOCK_SECONDS = {"paper": 0.25, "quick": 0.15, "tiny": 0.01}
 
 def size_config(size: str, vector_strategy: str | None = None) -> TrainConfig:
     """The size's preset, with ``vector_strategy`` where one is given."""
-    from paco.config import preset
-
     cfg = preset(SIZES[size])
     if vector_strategy:
         cfg = replace(cfg, env=replace(cfg.env, vector_strategy=vector_strategy))
@@ -44,17 +42,11 @@ def size_config(size: str, vector_strategy: str | None = None) -> TrainConfig:
 
 def task_count(cfg: TrainConfig) -> int:
     """How many tasks the config's envs hold."""
-    from paco.envs import task_list
-
     return len(task_list(cfg.env))
 
 
 def make_agent(cfg: TrainConfig, variant: str, device: torch.device) -> MultiTaskSAC:
     """A fresh agent of the config's widths, of the given variant, on the device."""
-    from paco.agent import MultiTaskSAC
-    from paco.config import VARIANTS
-    from paco.envs import ACTION_DIM, OBS_DIM
-
     agent_cfg = replace(cfg.agent, **VARIANTS[variant])
     return MultiTaskSAC(agent_cfg, task_count(cfg), OBS_DIM, ACTION_DIM).to(device)
 
@@ -62,10 +54,6 @@ def make_agent(cfg: TrainConfig, variant: str, device: torch.device) -> MultiTas
 def random_batch(num_tasks: int, per_task: int, device: torch.device | str = "cpu",
                  seed: int = 0) -> dict[str, Tensor]:
     """A batch grouped by task, ``(T, B, ...)``, of plausible random transitions."""
-    import torch
-
-    from paco.envs import ACTION_DIM, OBS_DIM
-
     g = torch.Generator().manual_seed(seed)
     t, b = num_tasks, per_task
     batch = {
@@ -152,8 +140,6 @@ def timed(
 
 
 def _sync_for(device: torch.device) -> Callable[[], None]:
-    import torch
-
     if device.type == "cuda":
         return torch.cuda.synchronize
     return lambda: None

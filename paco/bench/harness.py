@@ -1,24 +1,22 @@
-"""The ``paco bench`` command: its flags, the run over the chosen cases, the case's targets and
-conditions added to its result, and the table (or JSON list) printed at the end.
+"""The run over the chosen cases of ``paco bench`` (`paco.commands.bench` holds its options): each
+case's result with its targets and the conditions it ran under, and the table printed at the end.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
+import torch
+
 from paco.bench.collect import bench_collect
-from paco.bench.common import SIZES
 from paco.bench.layer import bench_layer
 from paco.bench.train import bench_train
 from paco.bench.trained import bench_trained
 from paco.bench.update import bench_update
-from paco.counts import count
 
 CASE_FUNCTIONS: dict[str, Callable[[argparse.Namespace, Any], dict[str, Any]]] = {
     "layer": bench_layer,
@@ -37,70 +35,20 @@ TARGETS: dict[str, dict[str, tuple[str, float]]] = {
 }
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``paco bench`` flags (no heavy imports here)."""
-    parser.add_argument("--case", action="append", choices=CASES,
-                        help="case to run (repeatable; default: all)")
-    parser.add_argument("--size", choices=list(SIZES), default="quick",
-                        help="paper (MT10 widths), quick (the quick preset) or tiny (seconds, "
-                             "for tests); default quick")
-    parser.add_argument("--repeats", type=count,
-                        help="timed rounds per case, or short runs for the train case "
-                             "(at most 3) (default: 10, tiny: 3)")
-    parser.add_argument("--warmup", type=count, default=3,
-                        help="untimed iterations of each side first; default 3")
-    parser.add_argument("--json", action="store_true",
-                        help="print a JSON list, one object per case, instead of a table")
-    parser.add_argument("--device", default="auto", help="auto, cpu or cuda; default auto")
-    parser.add_argument("--threads", type=count, help="torch CPU threads (default: torch's)")
-    parser.add_argument("--compile", action="store_true",
-                        help="torch.compile the networks of both sides (layer and update cases)")
-    parser.add_argument("--cuda-graph", action="store_true",
-                        help="update case: replay both updates as captured CUDA graphs (CUDA)")
-    parser.add_argument("--checkpoint", type=Path,
-                        help="trained case: a run folder or checkpoint whose agent to time "
-                             "(default: a fresh agent aged as training ages it)")
-    parser.add_argument("--vector-strategy", choices=["sync", "async"],
-                        help="collect and train: sync or async vector envs (default: preset's)")
-    parser.add_argument("--no-tensorboard", action="store_true",
-                        help="train: run without the TensorBoard training curves")
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run the chosen cases and print their table (or JSON)."""
-    import torch
-
-    from paco.errors import PacoError
-    from paco.train import resolve_device
-
-    if args.repeats is None:
-        args.repeats = 3 if args.size == "tiny" else 10
-    if args.repeats < 1 or args.warmup < 0:
-        raise PacoError("--repeats must be >= 1 and --warmup >= 0")
-    if args.threads is not None:
-        if args.threads < 1:
-            raise PacoError("--threads must be >= 1")
-        torch.set_num_threads(args.threads)
-    device = resolve_device(args.device)
-    if args.cuda_graph and device.type != "cuda":
-        raise PacoError("--cuda-graph needs a CUDA device (--device cuda)")
+def run_cases(args: argparse.Namespace, device: torch.device) -> list[dict[str, Any]]:
+    """The result of each case in ``--case`` (each once, in the order given; default: every case)
+    on ``device``, each announced on stderr as it starts."""
     results = []
     for case in dict.fromkeys(args.case or CASES):
         print(f"paco bench: {case} ({args.size}, {device})...", file=sys.stderr)
         result = CASE_FUNCTIONS[case](args, device)
         results.append(_finish(case, args, device, result))
-    if args.json:
-        print(json.dumps(results, indent=2))
-    else:
-        print(format_table(results))
-    return 0
+    return results
 
 
 def _finish(case: str, args: argparse.Namespace, device: Any, result: dict[str, Any]
             ) -> dict[str, Any]:
     """The case's JSON object: medians, ratios, targets, and the conditions it ran under."""
-    import torch
-
     out: dict[str, Any] = {"case": case, "size": args.size, "device": str(device)}
     out |= result
     met = {}

@@ -9,15 +9,14 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
+
+import torch
+from torch import Tensor, nn
 
 from paco.bench.common import size_config, task_count, timed
-
-if TYPE_CHECKING:
-    import torch
-    from torch import Tensor, nn
-
-    from paco.nn import CompositionalMLP
+from paco.envs import ACTION_DIM, OBS_DIM
+from paco.nn import CompositionalMLP
 
 
 def per_sample_forward(mlp: CompositionalMLP, x: Tensor, w: Tensor) -> Tensor:
@@ -27,8 +26,6 @@ def per_sample_forward(mlp: CompositionalMLP, x: Tensor, w: Tensor) -> Tensor:
     every sample through all K parameter groups and mixes the K outputs with the sample's w,
     so a layer costs K times a plain one. It is the benchmark's baseline, not used in training.
     """
-    import torch
-
     mix = w.t().unsqueeze(-1)  # (K, N, 1)
     for i, layer in enumerate(mlp.layers):
         k = layer.num_groups
@@ -41,8 +38,6 @@ def per_sample_forward(mlp: CompositionalMLP, x: Tensor, w: Tensor) -> Tensor:
 
 def plain_mlp(sizes: list[int]) -> nn.Sequential:
     """``nn.Linear`` layers of these widths with ReLU between them."""
-    from torch import nn
-
     layers: list[nn.Module] = []
     for a, b in zip(sizes[:-1], sizes[1:], strict=True):
         layers += [nn.Linear(a, b), nn.ReLU()]
@@ -50,11 +45,6 @@ def plain_mlp(sizes: list[int]) -> nn.Sequential:
 
 
 def bench_layer(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
-    import torch
-
-    from paco.envs import ACTION_DIM, OBS_DIM
-    from paco.nn import CompositionalMLP
-
     cfg = size_config(args.size)
     tasks, k, hidden = task_count(cfg), cfg.agent.num_groups, list(cfg.agent.hidden)
     per_task = max(1, cfg.agent.batch_size // tasks)

@@ -8,17 +8,21 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import math
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+import torch
+from torch import Tensor
+
+from paco.agent import MultiTaskSAC
+from paco.bases import load_checkpoint
 from paco.bench.common import cycling, make_agent, random_batch, size_config, timed
-
-if TYPE_CHECKING:
-    import torch
-    from torch import Tensor
-
-    from paco.agent import MultiTaskSAC
+from paco.checkpoint import agent_from_checkpoint
+from paco.envs import ACTION_DIM, OBS_DIM
+from paco.errors import PacoError
+from paco.nn import CompositionalLinear
 
 DEAD_UNIT_SHARE = 0.15
 """Share of hidden units `age_like_training` kills in each hidden layer."""
@@ -28,8 +32,6 @@ DEAD_UNIT_SHARE = 0.15
 def subnormals_kept() -> Iterator[None]:
     """This thread's arithmetic keeps subnormal floats inside the block (paco flushes them
     everywhere else, see `paco.fastpath.flush_subnormals`)."""
-    import torch
-
     torch.set_flush_denormal(False)
     try:
         yield
@@ -40,8 +42,6 @@ def subnormals_kept() -> Iterator[None]:
 @subnormals_kept()
 def subnormal_count(agent: MultiTaskSAC) -> tuple[int, int]:
     """(subnormal, all) float values among the agent's tensors and its Adam states."""
-    import torch
-
     tensors = list(agent.state_dict().values())
     for opt in agent.optimizers().values():
         tensors += [v for state in opt.state.values() for v in state.values()]
@@ -64,10 +64,6 @@ def age_like_training(agent: MultiTaskSAC, batch: dict[str, Tensor], seed: int =
     update so that their gradients are zero, and then ages the moments that got no gradient
     as that many further updates would: v by β2^n into the subnormal range, m to zero.
     """
-    import torch
-
-    from paco.nn import CompositionalLinear
-
     for _ in range(3):
         agent.update(batch)
     g = torch.Generator().manual_seed(seed)
@@ -93,16 +89,6 @@ def age_like_training(agent: MultiTaskSAC, batch: dict[str, Tensor], seed: int =
 
 
 def bench_trained(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
-    import copy
-
-    import torch
-
-    from paco.agent import MultiTaskSAC
-    from paco.bases import load_checkpoint
-    from paco.checkpoint import agent_from_checkpoint
-    from paco.envs import ACTION_DIM, OBS_DIM
-    from paco.errors import PacoError
-
     if device.type != "cpu":
         raise PacoError("the trained case measures CPU subnormal arithmetic; use --device cpu")
     if args.checkpoint is not None:

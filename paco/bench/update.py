@@ -7,15 +7,14 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+import torch
+from torch import Tensor
+
+from paco.agent import MultiTaskSAC
 from paco.bench.common import cycling, make_agent, random_batch, size_config, task_count, timed
-
-if TYPE_CHECKING:
-    import torch
-    from torch import Tensor
-
-    from paco.agent import MultiTaskSAC
+from paco.fastpath import GraphedUpdate
 
 
 def compile_networks(agent: MultiTaskSAC) -> None:
@@ -26,8 +25,6 @@ def compile_networks(agent: MultiTaskSAC) -> None:
 
 
 def bench_update(args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
-    import torch
-
     cfg = size_config(args.size)
     t = task_count(cfg)
     per_task = max(1, cfg.agent.batch_size // t)
@@ -40,8 +37,6 @@ def bench_update(args: argparse.Namespace, device: torch.device) -> dict[str, An
             compile_networks(agent)
         update: Callable[[dict[str, Tensor]], object] = agent.update
         if args.cuda_graph:
-            from paco.fastpath import GraphedUpdate
-
             update = GraphedUpdate(agent.update, agent.optimizers().values(), batches[0])
         sides[variant] = cycling(update, batches)
     shape = {"tasks": t, "per_task_batch": per_task,

@@ -15,11 +15,13 @@ from typing import IO, Any, Protocol
 
 from tqdm import tqdm
 
+from paco.commands.train import parse_fault, train_config_from_args
 from paco.config import TrainConfig, variant_name
 from paco.errors import PacoError
 from paco.run_folder import atomic_write_json
 from paco.sweep.grid import Trial, grid, parse_seeds, parse_variants, plan
 from paco.sweep.runner import Job, last_metrics
+from paco.task_names import short_name, task_list
 
 INDEX = "sweep.json"
 FORMAT = 1
@@ -123,9 +125,6 @@ def new_sweep(out: Path, given: list[str], recipe: str | None, scale: float | No
 
 def _resolve(parser: argparse.ArgumentParser, argv: list[str]) -> tuple[TrainConfig, list[str]]:
     """The config and task list that ``paco train ARGV`` would run, or its one-line error."""
-    from paco.envs import task_list
-    from paco.train_command import parse_fault, train_config_from_args
-
     ns = parser.parse_args(argv)
     cfg = train_config_from_args(ns)
     tasks = list(task_list(cfg.env))
@@ -135,8 +134,6 @@ def _resolve(parser: argparse.ArgumentParser, argv: list[str]) -> tuple[TrainCon
 
 def _trial_name(cfg: TrainConfig, tasks: list[str]) -> str:
     """``paco-mt10-rand-s0``: variant, task set, goals, seed."""
-    from paco.envs import short_name
-
     what = cfg.env.benchmark if not cfg.env.tasks else f"{len(tasks)}tasks"
     if len(tasks) == 1:
         what = short_name(tasks[0])

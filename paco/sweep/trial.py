@@ -12,6 +12,7 @@ import os
 import signal
 import sys
 
+from paco.cli import main as cli_main
 from paco.sweep.runner import PARENT_ENV
 
 PR_SET_PDEATHSIG = 1
@@ -31,8 +32,6 @@ def _stop_with_parent() -> None:
 
 def main(argv: list[str]) -> int:
     _stop_with_parent()
-    from paco.cli import main as cli_main
-
     return cli_main(["train", *argv])
 
 

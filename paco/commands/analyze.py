@@ -1,8 +1,9 @@
 """``paco analyze``: pick views, find their inputs, write figures and tables, print the paths.
 
 Parsing stays cheap (no matplotlib, pandas or torch here at import time), because ``paco``
-builds every subcommand's parser on each call. Every view is one module of ``analysis`` with
-a ``write(..., out) -> list[Path]``; this module only plans which to run, on what, and where.
+builds every subcommand's parser on each call; a view's module loads once the options are
+checked and the view is planned. Every view is one module of ``analysis`` with a
+``write(..., out) -> list[Path]``; this module only plans which to run, on what, and where.
 A new view is a new module, its flag in `add_arguments` and one branch in `_Planner.plan`.
 """
 
@@ -29,6 +30,30 @@ PAPER_DIR = Path("paco-paper")
 
 VIEWS = ("pca", "heatmap", "tables", "curves", "continual", "paper", "video")
 _NEWEST = "newest"  # --video given without a checkpoint
+EPILOG = (
+    "inputs:\n"
+    "  checkpoint views (--pca, --heatmap, --video) use --checkpoint, default your newest\n"
+    "  run under checkpoints/ (else the shipped transfer base), and each run's newest\n"
+    "  checkpoint (its best.ckpt with --best);\n"
+    "  run views (--tables, --curves) use --runs, default the run folders of those\n"
+    "  checkpoints, and read metrics.csv, so --best does not change them.\n"
+    "output folders (without --out):\n"
+    "  checkpoint views: RUN/analysis/ in the checkpoint's run folder\n"
+    "  run views: analysis/ in the folder that holds all the runs (a sweep folder)\n"
+    "  --continual: analysis/ beside extension.json\n"
+    "  --paper: paper/ in the first of those folders, or ./paco-paper/ when alone\n"
+    "  with --out DIR: DIR itself (DIR/<run name> when checkpoints of several runs are\n"
+    "  drawn), and DIR/paper/ for --paper\n"
+    "statistics:\n"
+    "  tables and curve bands use the sample standard deviation over seeds (ddof=1);\n"
+    "  the paper's numbers are shown as published, in percent.\n"
+    "examples:\n"
+    "  paco analyze --pca --heatmap --checkpoint checkpoints/RUN\n"
+    "  paco analyze --tables --curves --runs checkpoints/sweep --at-steps 1e6,2e6\n"
+    "  paco analyze --paper\n"
+    "  paco analyze --all --runs checkpoints/sweep --out report/"
+)
+"""The end of ``paco analyze --help``: inputs, output folders, statistics, examples."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,30 +64,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "paper's own numbers. Headless (matplotlib Agg): figures are written as PNG and PDF,\n"
         "tables as Markdown, LaTeX and CSV, and every path written is printed."
     )
-    parser.epilog = (
-        "inputs:\n"
-        "  checkpoint views (--pca, --heatmap, --video) use --checkpoint, default your newest\n"
-        "  run under checkpoints/ (else the shipped transfer base), and each run's newest\n"
-        "  checkpoint (its best.ckpt with --best);\n"
-        "  run views (--tables, --curves) use --runs, default the run folders of those\n"
-        "  checkpoints, and read metrics.csv, so --best does not change them.\n"
-        "output folders (without --out):\n"
-        "  checkpoint views: RUN/analysis/ in the checkpoint's run folder\n"
-        "  run views: analysis/ in the folder that holds all the runs (a sweep folder)\n"
-        "  --continual: analysis/ beside extension.json\n"
-        "  --paper: paper/ in the first of those folders, or ./paco-paper/ when alone\n"
-        "  with --out DIR: DIR itself (DIR/<run name> when checkpoints of several runs are\n"
-        "  drawn), and DIR/paper/ for --paper\n"
-        "statistics:\n"
-        "  tables and curve bands use the sample standard deviation over seeds (ddof=1);\n"
-        "  the paper's numbers are shown as published, in percent.\n"
-        "examples:\n"
-        "  paco analyze --pca --heatmap --checkpoint checkpoints/RUN\n"
-        "  paco analyze --tables --curves --runs checkpoints/sweep --at-steps 1e6,2e6\n"
-        "  paco analyze --paper\n"
-        "  paco analyze --all --runs checkpoints/sweep --out report/"
-    )
-    views = parser.add_argument_group("views")
+    parser.epilog = EPILOG
+    _add_views(parser.add_argument_group("views"))
+    _add_inputs(parser.add_argument_group("inputs and outputs"))
+    _add_options(parser.add_argument_group("options"))
+
+
+def _add_views(views: argparse._ArgumentGroup) -> None:
+    """One flag per view, and --report, --check, --all."""
     views.add_argument("--pca", action="store_true",
                        help="2-D PCA of the tasks' compositional vectors (Figure 8); needs 3+ "
                             "tasks; after paco extend, its new tasks are marked apart from the "
@@ -98,7 +107,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "records, else 0; writes nothing")
     views.add_argument("--all", action="store_true",
                        help="every view its inputs allow; the others are skipped with a note")
-    inputs = parser.add_argument_group("inputs and outputs")
+
+
+def _add_inputs(inputs: argparse._ArgumentGroup) -> None:
+    """Where the views read from and write to."""
     inputs.add_argument("--checkpoint", type=Path, action="append", default=[], metavar="PATH",
                         help="checkpoint file, run folder (its newest checkpoint) or shipped base "
                              "(transfer, quick); repeatable (default: your newest run under "
@@ -112,7 +124,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     inputs.add_argument("--out", type=Path, metavar="DIR",
                         help="write everything here (default: each view's folder, listed under "
                              "'output folders' below)")
-    options = parser.add_argument_group("options")
+
+
+def _add_options(options: argparse._ArgumentGroup) -> None:
+    """The settings of one view or another (--at-steps, the video's)."""
     options.add_argument("--at-steps", metavar="LIST",
                          help="also tabulate at these total env steps, e.g. 1e6,2e6: each run's "
                               "nearest evaluation, if within eval_every/2 (default: none; the "

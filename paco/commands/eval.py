@@ -1,5 +1,5 @@
-"""``paco eval``: evaluate a checkpoint and print its per-task success table. Heavy imports
-wait until `run`."""
+"""``paco eval``: evaluate a checkpoint and print its per-task success table. The options are
+checked before the checkpoint and its modules load."""
 
 from __future__ import annotations
 
@@ -9,14 +9,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from paco.config import EVAL_SEED, MAX_INIT_NOISE
 from paco.counts import count
 from paco.errors import PacoError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """``paco eval``'s options."""
-    from paco.config import EVAL_SEED, MAX_INIT_NOISE
-
     p.description = None  # paco eval --help shows its usage and options only
     p.add_argument("--checkpoint", type=Path,
                    help="checkpoint file, run folder, or shipped base (transfer, quick); default: your "
@@ -35,16 +34,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from paco.bases import default_checkpoint
-    from paco.config import EVAL_SEED, MAX_INIT_NOISE
-    from paco.policy import evaluate_policy, load
-
+    """Check the options, load the checkpoint, evaluate it and print the table (or JSON)."""
     if args.episodes is not None and args.episodes < 1:
         raise PacoError("--episodes must be >= 1")
     if args.seed is not None and args.seed < 0:
         raise PacoError("--seed must be >= 0")
     if args.init_noise is not None and not 0 <= args.init_noise <= MAX_INIT_NOISE:
         raise PacoError(f"--init-noise must be in [0, {MAX_INIT_NOISE}] metres")
+    from paco.bases import default_checkpoint
+    from paco.policy import evaluate_policy, load
+
     policy = load(args.checkpoint or default_checkpoint(), best=args.best)
     episodes = args.episodes or policy.config.eval_episodes
     seed = EVAL_SEED if args.seed is None else args.seed

@@ -1,4 +1,6 @@
-"""``paco extend``: the command line. Heavy imports wait until `run`."""
+"""``paco extend``: its options and the run that learns new tasks on a checkpoint. The recipe,
+its settings and the new tasks' names are checked before torch, Meta-World or the checkpoint
+loads."""
 
 from __future__ import annotations
 
@@ -19,8 +21,10 @@ from continual.options import (
     validate,
     with_recipe,
 )
+from paco.config import MAX_GROUPS
 from paco.counts import count
 from paco.errors import PacoError
+from paco.task_names import resolve_tasks
 
 if TYPE_CHECKING:
     from continual.report import Curve
@@ -103,22 +107,23 @@ def _options(args: argparse.Namespace) -> ExtendOptions:
 
 
 def run(args: argparse.Namespace) -> int:
-    from continual.extend import default_out, extend, load_base, new_task_list
-    from continual.report import format_report
-    from paco.bases import default_checkpoint, resolve_checkpoint
-    from paco.config import MAX_GROUPS
-    from paco.run_folder import DEFAULT_ROOT
-
+    """Check the options and task names, load the checkpoint, learn the tasks, print the report."""
     if args.resume is not None:
         return _resume(args)
     opts = _options(args)
+    named_tasks = list(resolve_tasks(args.new_task)) if args.new_task else []  # the -v2 notes print here
+    from continual.extend import default_out, extend, load_base, new_task_list
+    from continual.report import format_report
+    from paco.bases import default_checkpoint, resolve_checkpoint
+    from paco.run_folder import DEFAULT_ROOT
+
     file = resolve_checkpoint(args.checkpoint or default_checkpoint(), best=args.best)
     print(f"checkpoint: {file}", flush=True)
     base = load_base(file)
     if args.sequence:
         tasks = new_task_list(list(SEQUENCES[args.sequence]), base, sequence=args.sequence)
     else:
-        tasks = new_task_list(args.new_task, base)
+        tasks = new_task_list(named_tasks, base)
     grows = opts.grow_groups if opts.method == "paco" else 0
     most = base.config.agent.num_groups + grows * len(tasks)
     if most > MAX_GROUPS:
@@ -140,9 +145,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _resume(args: argparse.Namespace) -> int:
     """``--resume OUT``: the report's options and tasks; any other choice is an error."""
-    from continual.extend import resume
-    from continual.report import format_report
-
     for flag in ("checkpoint", "out"):
         if getattr(args, flag) is not None:
             raise PacoError(f"--resume continues in OUT from its own checkpoint; leave out --{flag}")
@@ -152,6 +154,9 @@ def _resume(args: argparse.Namespace) -> int:
         if getattr(args, name) not in (None, []):
             raise PacoError(f"--resume keeps the options in {args.resume}/extension.json; leave "
                             f"out --{name.replace('_', '-')}")
+    from continual.extend import resume
+    from continual.report import format_report
+
     references, runs = _references(args.reference)
     record = resume(args.resume, references, runs, not args.no_progress, not args.no_tensorboard)
     print()

@@ -1,5 +1,6 @@
-"""``paco train``: the command line (its options, the config they describe, the run they
-start or resume). Heavy imports wait until `run`."""
+"""``paco train``: its options, the config they describe, and the run they start, resume or
+continue in a new folder. The config and its tasks are checked before torch, Meta-World or a
+checkpoint loads."""
 
 from __future__ import annotations
 
@@ -8,20 +9,39 @@ import contextlib
 import sys
 import textwrap
 import time
-from collections.abc import Collection
+from collections.abc import Callable, Collection
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from paco.commands.eval import best_note
+from paco.config import (
+    EVAL_SEED,
+    PRESETS,
+    TrainConfig,
+    apply_overrides,
+    field_docs,
+    flatten,
+    load_toml,
+    parse_set,
+    preset,
+    to_dict,
+    validate,
+    variant_name,
+)
 from paco.counts import count
 from paco.errors import PacoError
 from paco.helptext import plain_text
+from paco.task_names import resolve_task, task_list
+
+if TYPE_CHECKING:
+    from paco.train import FaultInjection
 
 DEFAULT_PRESET = "paper"
 
+
 def preset_default(key: str) -> str:
     """``(default: the preset's; paper: VALUE)`` for the dotted config ``key``."""
-    from paco.config import PRESETS, flatten, to_dict
-
     value = flatten(to_dict(PRESETS[DEFAULT_PRESET]))[key]
     shown = f"{value:,}" if isinstance(value, int) and not isinstance(value, bool) else value
     return f"(default: the preset's; {DEFAULT_PRESET}: {shown})"
@@ -30,8 +50,6 @@ def preset_default(key: str) -> str:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """``paco train``'s description, its epilog (the presets and every config key) and its
     options."""
-    from paco.config import PRESETS, field_docs
-
     rows = "\n".join(
         f"  {name:<32} {tp:<12} {default}"
         + "".join(f"\n      {line}" for line in textwrap.wrap(plain_text(doc), 82))
@@ -69,8 +87,13 @@ def add_train_options(p: argparse._ActionsContainer, *,
         if flags[0].lstrip("-").replace("-", "_") not in skip:
             added.append(p.add_argument(*flags, **kwargs))
 
-    from paco.config import PRESETS, variant_name
+    _add_config_options(add)
+    _add_run_options(add)
+    return added
 
+
+def _add_config_options(add: Callable[..., None]) -> None:
+    """The options that choose the config: preset, files, keys, tasks, method, sizes."""
     paper_variant = variant_name(PRESETS[DEFAULT_PRESET].agent)
     add("--preset", help=f"named configuration, listed below (default: {DEFAULT_PRESET})")
     add("--config", type=Path,
@@ -105,6 +128,10 @@ def add_train_options(p: argparse._ActionsContainer, *,
         help=f"env steps between evaluations (and checkpoints) {preset_default('eval_every')}")
     add("--eval-episodes", type=count,
         help=f"evaluation episodes per task {preset_default('eval_episodes')}")
+
+
+def _add_run_options(add: Callable[..., None]) -> None:
+    """The options of the run itself: what it stores and logs, its folder, resuming, faults."""
     add("--save-buffer", action="store_true",
         help="store the replay buffer in checkpoints (exact resume, larger files)")
     add("--log-every", type=count,
@@ -125,18 +152,15 @@ def add_train_options(p: argparse._ActionsContainer, *,
         help="multiply TASK's critic loss by SCALE from env step STEP on, for stability tests "
              "(default: none)")
     add("--no-progress", action="store_true", help="hide the progress bar")
-    return added
 
 
-def train_config_from_args(args: argparse.Namespace, base=None):
+def train_config_from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
     """The `TrainConfig` that a ``paco train`` command line describes: its options applied to
     ``base``, or to ``--preset`` (default paper) when there is none."""
-    from paco import config as C
-
-    cfg = base if base is not None else C.preset(args.preset or DEFAULT_PRESET)
+    cfg = base if base is not None else preset(args.preset or DEFAULT_PRESET)
     if args.config:
-        cfg = C.apply_overrides(cfg, C.load_toml(args.config))
-    cfg = C.apply_overrides(cfg, C.parse_set(args.set))
+        cfg = apply_overrides(cfg, load_toml(args.config))
+    cfg = apply_overrides(cfg, parse_set(args.set))
     flags = {
         "env.benchmark": args.benchmark,
         "env.goals": args.goals,
@@ -163,33 +187,32 @@ def train_config_from_args(args: argparse.Namespace, base=None):
             raise PacoError("--tasks needs at least one task name")
     elif args.benchmark:
         flags["env.tasks"] = []
-    cfg = C.apply_overrides(cfg, {k: v for k, v in flags.items() if v is not None})
-    cfg = C.validate(cfg)
-    from paco.envs import task_list
-
+    cfg = apply_overrides(cfg, {k: v for k, v in flags.items() if v is not None})
+    cfg = validate(cfg)
     resolved = task_list(cfg.env)  # resolves aliases once, with the notice
     if cfg.env.tasks:
-        cfg = C.apply_overrides(cfg, {"env.tasks": list(resolved)})
+        cfg = apply_overrides(cfg, {"env.tasks": list(resolved)})
     return cfg
 
 
-def parse_fault(text: str | None, tasks: list[str]):
+def parse_fault(text: str | None, tasks: list[str]) -> FaultInjection | None:
+    """``--inject-fault TASK@STEP:SCALE`` for a run of ``tasks``, checked before paco.train
+    (which holds `FaultInjection`) is imported; None without the option."""
     if text is None:
         return None
-    from paco.envs import resolve_task
-    from paco.train import FaultInjection
-
     try:
         task, rest = text.split("@")
         step, scale = rest.split(":")
-        fault = FaultInjection(resolve_task(task), count(step), float(scale))
+        task, at_step, factor = resolve_task(task), count(step), float(scale)
     except ValueError:
         raise PacoError(f"--inject-fault expects TASK@STEP:SCALE, got {text!r}") from None
-    if not 0 < fault.scale <= 1e38 or fault.at_step < 0:
+    if not 0 < factor <= 1e38 or at_step < 0:
         raise PacoError("--inject-fault needs STEP >= 0 and 0 < SCALE <= 1e38")
-    if fault.task not in tasks:
-        raise PacoError(f"--inject-fault task {fault.task} is not one of the run's tasks")
-    return fault
+    if task not in tasks:
+        raise PacoError(f"--inject-fault task {task} is not one of the run's tasks")
+    from paco.train import FaultInjection
+
+    return FaultInjection(task, at_step, factor)
 
 
 REWARD_FIELDS = ("reward_version", "drawer_open_weights")
@@ -198,7 +221,7 @@ not the learner, so the policy carries over and only its replay buffer (whose re
 stale) is dropped."""
 
 
-def resumed_config(args: argparse.Namespace, saved, fork: bool = False):
+def resumed_config(args: argparse.Namespace, saved: TrainConfig, fork: bool = False) -> TrainConfig:
     """The saved config of a run to resume, with ``--steps`` and the logging options if given.
 
     A resumed run keeps its config, so other options must describe the same run (``paco
@@ -207,10 +230,6 @@ def resumed_config(args: argparse.Namespace, saved, fork: bool = False):
     so it may change. A ``fork`` (a run continued in a new folder) may also change the reward
     (`REWARD_FIELDS`).
     """
-    from dataclasses import replace
-
-    from paco.config import flatten, to_dict, validate
-
     asked = train_config_from_args(args, base=None if args.preset else saved)
     old, new = flatten(to_dict(saved)), flatten(to_dict(asked))
     reward = {f"env.{name}" for name in REWARD_FIELDS}
@@ -230,29 +249,25 @@ def resumed_config(args: argparse.Namespace, saved, fork: bool = False):
 
 
 def run(args: argparse.Namespace) -> int:
-    from paco.bases import is_shipped, named, refuse_shipped
-    from paco.envs import task_list
-    from paco.evaluate import format_table
-    from paco.run_folder import DEFAULT_ROOT, fork_run, read_run_config, writing
-    from paco.train import train
+    """Check the command line, train, then print the final and the best checkpoint's tables.
 
-    if args.run_dir is not None:
-        refuse_shipped(args.run_dir, "--run-dir")
+    A new run's config, tasks and --inject-fault are checked before torch or Meta-World loads;
+    a resumed run's need its saved config, so its checkpoint's modules load first."""
     if args.resume:
-        source = named(args.resume)
-        fork = args.run_dir is not None and args.run_dir.resolve() != source.resolve()
-        if not fork and is_shipped(source):
-            raise PacoError(f"{source} is a base shipped with paco, which paco train does not "
-                            f"change; continue it in a folder of your own: --resume "
-                            f"{args.resume} --run-dir checkpoints/NAME")
-        cfg = resumed_config(args, read_run_config(source), fork=fork)
-        run_dir = args.run_dir if fork else source
+        source, run_dir, fork, cfg = _resumed_run(args)
     else:
-        fork, cfg = False, train_config_from_args(args)
-        run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset or DEFAULT_PRESET, cfg)
+        source, fork, cfg = None, False, train_config_from_args(args)
     tasks = list(task_list(cfg.env))
     fault = parse_fault(args.inject_fault, tasks)
+    from paco.bases import refuse_shipped
+    from paco.evaluate import format_table
+    from paco.run_folder import DEFAULT_ROOT, fork_run, writing
+    from paco.train import train
+
     if not args.resume:
+        if args.run_dir is not None:
+            refuse_shipped(args.run_dir, "--run-dir")
+        run_dir = args.run_dir or DEFAULT_ROOT / _run_name(args.preset or DEFAULT_PRESET, cfg)
         note = cost_note(args.preset or DEFAULT_PRESET, cfg, len(tasks))
         if note:
             print(note, file=sys.stderr)
@@ -275,12 +290,28 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _resumed_run(args: argparse.Namespace) -> tuple[Path, Path, bool, TrainConfig]:
+    """``--resume RUN_DIR``: the run continued, the folder it goes on in, whether that is a new
+    folder (a fork), and the config it goes on with."""
+    from paco.bases import is_shipped, named, refuse_shipped
+    from paco.run_folder import read_run_config
+
+    if args.run_dir is not None:
+        refuse_shipped(args.run_dir, "--run-dir")
+    source = named(args.resume)
+    fork = args.run_dir is not None and args.run_dir.resolve() != source.resolve()
+    if not fork and is_shipped(source):
+        raise PacoError(f"{source} is a base shipped with paco, which paco train does not "
+                        f"change; continue it in a folder of your own: --resume "
+                        f"{args.resume} --run-dir checkpoints/NAME")
+    cfg = resumed_config(args, read_run_config(source), fork=fork)
+    return source, args.run_dir if fork else source, fork, cfg
+
+
 def report_best(run_dir: Path, episodes: int) -> None:
     """The run's best checkpoint, measured as ``paco eval --best`` does (on other episodes than
     those it was chosen on, as many as the final table's), and how to use it."""
     from paco.checkpoint import best_checkpoint
-    from paco.config import EVAL_SEED
-    from paco.eval_command import best_note
     from paco.policy import evaluate_policy, load
 
     if not best_checkpoint(run_dir).exists():
@@ -299,7 +330,7 @@ CPU_SIZED_STEPS = 1_000_000
 """A CPU run longer than this is told what fits a CPU better (quick is 300k)."""
 
 
-def cost_note(preset: str, cfg, num_tasks: int) -> str | None:
+def cost_note(preset: str, cfg: TrainConfig, num_tasks: int) -> str | None:
     """For a long run on a CPU: its size, and what fits a CPU; None for any other run."""
     from paco.train import resolve_device
 
@@ -315,11 +346,9 @@ def cost_note(preset: str, cfg, num_tasks: int) -> str | None:
             "`paco analyze --pca`.")
 
 
-def _run_name(preset: str, cfg) -> str:
+def _run_name(preset: str, cfg: TrainConfig) -> str:
     what = cfg.env.benchmark if not cfg.env.tasks else f"{len(cfg.env.tasks)}tasks"
     if len(cfg.env.tasks) == 1:
         what = cfg.env.tasks[0]
-    from paco.config import variant_name
-
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return f"{preset}-{variant_name(cfg.agent)}-{what}-{cfg.env.goals}-s{cfg.seed}-{stamp}"
