@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import sys
 import tomllib
 import types
 import typing
@@ -169,6 +170,13 @@ class TrainConfig:
     device: str = "auto"
     save_buffer: bool = False
     """Store the replay buffer in checkpoints, so a resumed run continues exactly."""
+    overlap_collection: bool = False
+    """Step the envs (in a worker thread, or the async envs' processes) while the agent updates,
+    so that a second core hides the env step. This changes the algorithm a little: the update
+    beside vector step t draws from the steps before t only, so the actor acting at step t+1
+    is one update behind the data (without overlap, the update after step t draws from step t
+    too). As many updates as without overlap (one fewer where learning starts at step 0).
+    Off: the paper's order, collect then update."""
     log: LogConfig = field(default_factory=LogConfig)
 
 
@@ -405,15 +413,41 @@ def field_docs() -> list[tuple[str, str, str, str]]:
     return rows
 
 
+BUILTIN_NETWORKS = ("compositional", "onehot")
+"""The networks `paco.nn.NETWORKS` declares itself (tests/test_commands.py compares them)."""
+
+
+def network_names() -> tuple[str, ...]:
+    """The ``agent.network`` names known so far: `paco.nn.NETWORKS`'s once paco.nn is imported
+    (code that registers a network has imported it), else `BUILTIN_NETWORKS`, so that checking
+    a config does not load torch."""
+    networks = getattr(sys.modules.get("paco.nn"), "NETWORKS", None)
+    return BUILTIN_NETWORKS if networks is None else tuple(networks)
+
+
 def validate(config: TrainConfig) -> TrainConfig:
     """Reject values that cannot work, with one line naming the field."""
-    from paco.nn import NETWORKS  # torch: imported only once a config is checked
+    checks = [*_method_checks(config.agent), *_env_checks(config.env),
+              *_agent_checks(config.agent), *_run_checks(config)]
+    for ok, message in checks:
+        if not ok:
+            raise PacoError(message)
+    return config
 
-    a, e = config.agent, config.env
-    checks = [
-        (a.network in NETWORKS, f"agent.network must be one of {', '.join(NETWORKS)}"),
+
+def _method_checks(a: AgentConfig) -> list[tuple[bool, str]]:
+    """(passes, message) for the agent's network and extreme-loss handling."""
+    networks = network_names()
+    return [
+        (a.network in networks, f"agent.network must be one of {', '.join(networks)}"),
         (a.extreme_loss in EXTREME_LOSSES,
          f"agent.extreme_loss must be one of {', '.join(EXTREME_LOSSES)}"),
+    ]
+
+
+def _env_checks(e: EnvConfig) -> list[tuple[bool, str]]:
+    """(passes, message) for each ``env.*`` setting."""
+    return [
         (e.goals in ("random", "fixed"), "env.goals must be random or fixed"),
         (e.benchmark in ("mt10", "mt50"), "env.benchmark must be mt10 or mt50"),
         (e.reward_version in ("v1", "v2"), "env.reward_version must be v1 or v2"),
@@ -424,6 +458,12 @@ def validate(config: TrainConfig) -> TrainConfig:
          "env.drawer_open_weights needs env.reward_version v2 (its terms are v2's)"),
         (e.vector_strategy in ("sync", "async"), "env.vector_strategy must be sync or async"),
         (1 <= e.episode_length <= 100_000, "env.episode_length must be in [1, 100000]"),
+    ]
+
+
+def _agent_checks(a: AgentConfig) -> list[tuple[bool, str]]:
+    """(passes, message) for the agent's sizes, learning rates and loss settings."""
+    return [
         (1 <= a.num_groups <= MAX_GROUPS, f"agent.num_groups (K) must be in [1, {MAX_GROUPS}]"),
         (len(a.hidden) >= 1 and all(1 <= h <= 65536 for h in a.hidden),
          "agent.hidden must be one or more sizes in [1, 65536]"),
@@ -449,6 +489,12 @@ def validate(config: TrainConfig) -> TrainConfig:
         (a.extreme_loss_threshold > 0, "agent.extreme_loss_threshold must be > 0"),
         (math.isfinite(a.composition_critic_weight) and a.composition_critic_weight > 0,
          "agent.composition_critic_weight must be a number > 0"),
+    ]
+
+
+def _run_checks(config: TrainConfig) -> list[tuple[bool, str]]:
+    """(passes, message) for the run's own settings: steps, replay, evaluation, seed, device."""
+    return [
         (1 <= config.total_steps <= 10**12, "total_steps (--steps) must be in [1, 1e12]"),
         (config.exploration_steps >= 0, "exploration_steps must be >= 0"),
         (1 <= config.buffer_size <= 10**10, "buffer_size must be in [1, 1e10]"),
@@ -465,7 +511,3 @@ def validate(config: TrainConfig) -> TrainConfig:
         (config.device in ("auto", "cpu", "cuda") or config.device.startswith("cuda:"),
          "device must be auto, cpu or cuda"),
     ]
-    for ok, message in checks:
-        if not ok:
-            raise PacoError(message)
-    return config
