@@ -13,6 +13,7 @@ import shutil
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -263,9 +264,12 @@ class _Trainer:
         the run stops."""
         with _StopFlag() as stop, one_blas_thread(), self.logger:
             while self.vstep < self.total_vsteps and stop.signum is None:
-                self.collect()
-                if self.vstep >= self.learning_starts:
-                    self.learn()
+                if self.config.overlap_collection:
+                    self.collect(beside=self.learn if self._update_beside_due() else None)
+                else:
+                    self.collect()
+                    if self.vstep >= self.learning_starts:
+                        self.learn()
                 self.bar.update(self.num_tasks)
                 if self._curve_point_due():
                     self.log_curves()
@@ -278,13 +282,14 @@ class _Trainer:
 
     # collect
 
-    def collect(self) -> None:
-        """One env step of every task: act, step the envs, store the transitions."""
+    def collect(self, beside: Callable[[], object] | None = None) -> None:
+        """One env step of every task: act, step the envs (while ``beside`` runs, if given),
+        store the transitions."""
         if (self.vstep + 1) % self.config.env.episode_length == 0:
             self.pre_reset_env_rng = env_rng_state(self.envs)  # this step ends every episode
         actions = self._act()
         self.clock.mark("act")
-        terminated, truncated, info = self.loop.collect(actions)
+        terminated, truncated, info = self.loop.collect(actions, beside)
         self.stats.add_train_success(step_success(info, self.num_tasks), terminated | truncated)
         self.clock.mark("store")
         self.vstep += 1
@@ -301,6 +306,12 @@ class _Trainer:
         return actions
 
     # learn
+
+    def _update_beside_due(self) -> bool:
+        """With ``overlap_collection``: whether the vector step about to be taken has an update
+        beside it, on the steps before it (as many updates as without overlap, less one where
+        learning starts at step 0 and there is no step before)."""
+        return self.vstep + 1 >= self.learning_starts and self.buffer.size > 0
 
     def learn(self) -> None:
         """One update on a batch drawn from every task's replay."""
@@ -397,7 +408,7 @@ class _Trainer:
     def finish(self) -> RunResult:
         """Close the progress bar and the envs; hand over the timings and the result."""
         self.bar.close()
-        self.envs.close()
+        self.loop.close()
         self.eval_envs.close()
         if self.timings is not None:
             self.timings.update(self.clock.totals)

@@ -14,7 +14,7 @@ import torch
 
 from paco.bench.collect import bench_collect
 from paco.bench.layer import bench_layer
-from paco.bench.train import bench_train
+from paco.bench.train import bench_train, core_lines
 from paco.bench.trained import bench_trained
 from paco.bench.update import bench_update
 
@@ -89,6 +89,7 @@ def format_table(results: list[dict[str, Any]]) -> str:
                          f"(raw {r['raw_env_steps_per_s']:.0f}); wall time: {share}")
             lines.append(f"{'':15} projected full {r['shape']['preset']} run: "
                          f"{r['projected_full_run_hours']:.1f} h")
+            lines += core_lines(r)
     threads = results[0]["threads"] if results else "?"
     lines.append(f"({threads} torch threads; 1-min load average {os.getloadavg()[0]:.1f}; "
                  "ratios are medians of per-round ratios)")
