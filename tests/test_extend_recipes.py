@@ -9,7 +9,7 @@ import pytest
 
 from continual.options import DEFAULT_RECIPE, RECIPES, SETTINGS, ExtendOptions, RecipeSettings
 from paco.cli import build_parser, main
-from paco.commands.extend import _options
+from paco.commands.extend import options_from_args
 
 KEYS = ("search_start", "grow_init", "grow_alpha", "grow_critic", "grow_w", "search_patience")
 DOCUMENTED = {
@@ -28,7 +28,7 @@ DOCUMENTED = {
 
 def options(*argv: str) -> ExtendOptions:
     """The options that ``paco extend ARGV`` describes."""
-    return _options(build_parser().parse_args(["extend", "--new-task", "reach-wall-v3", *argv]))
+    return options_from_args(build_parser().parse_args(["extend", "--new-task", "reach-wall-v3", *argv]))
 
 
 def settings(opts: ExtendOptions) -> tuple:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from paco.commands.sweep import _train_parser
+from paco.commands.sweep import train_parser
 from paco.commands.train import train_config_from_args
 from paco.config import VARIANTS, variant_name
 from paco.errors import PacoError
@@ -56,12 +56,12 @@ def test_recipe_expands_to_the_papers_grid(name, benchmark, goals, variants, ste
 def test_recipe_trials_are_paco_train_runs(tmp_path):
     assert set(RECIPES) == {"table4", "table5", "table6", "figure5"}
     s = new_sweep(tmp_path / "out", ["--preset", "smoke"], "table5", 0.001, None, "0-2",
-                  _train_parser())
+                  train_parser())
     assert not (tmp_path / "out").exists()
     assert [t.name for t in s.trials] == [f"{v}-mt50-rand-s{i}" for v in ("paco", "mtsac")
                                           for i in range(3)]
     assert s.meta["eval_points"] == [100_000] and s.meta["view"] == "--tables"
-    cfg = train_config_from_args(_train_parser().parse_args(s.trials[1].args))
+    cfg = train_config_from_args(train_parser().parse_args(s.trials[1].args))
     assert (cfg.env.benchmark, cfg.env.tasks, cfg.env.goals) == ("mt50", (), "random")
     assert (variant_name(cfg.agent), cfg.seed, cfg.agent.num_groups) == ("paco", 1, 20)
     assert (cfg.total_steps, cfg.eval_every, cfg.agent.hidden) == (100_000, 1000, (32, 32))

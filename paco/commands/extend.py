@@ -98,7 +98,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write no TensorBoard event files (OUT/tb/: the stages' curves)")
 
 
-def _options(args: argparse.Namespace) -> ExtendOptions:
+def options_from_args(args: argparse.Namespace) -> ExtendOptions:
     """The options the command line describes: the recipe, its --set overrides, the flags."""
     given = {name: getattr(args, name) for name in FIELD_FLAGS if getattr(args, name) is not None}
     opts = ExtendOptions(**given, progress=not args.no_progress,
@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     """Check the options and task names, load the checkpoint, learn the tasks, print the report."""
     if args.resume is not None:
         return _resume(args)
-    opts = _options(args)
+    opts = options_from_args(args)
     named_tasks = list(resolve_tasks(args.new_task)) if args.new_task else []  # the -v2 notes print here
     from continual.extend import default_out, extend, load_base, new_task_list
     from continual.report import format_report

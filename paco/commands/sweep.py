@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 PER_TRIAL = {"variant", "seed", "run_dir", "resume", "overwrite", "no_progress"}
 
 
-def _train_parser() -> argparse.ArgumentParser:
+def train_parser() -> argparse.ArgumentParser:
     """The ``paco train`` parser, built by `paco.commands.train`'s own definition."""
     parser = Parser(prog="paco train")
     add_train_options(parser)
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         if args.wandb and args.wandb_group is None:  # one W&B group per sweep
             given += ["--wandb-group", out.resolve().name]
         sweep = new_sweep(out, given, args.recipe, args.scale, args.variant, args.seeds,
-                          _train_parser())
+                          train_parser())
     if all(t.state == "done" for t in sweep.trials):
         summary(sweep, 0.0)
         return 0
