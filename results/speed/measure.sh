@@ -8,6 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 . .venv/bin/activate
 out=results/speed
+scratch=$(mktemp -d)   # run folders and py-spy files, not kept
 echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg); cpus: $(nproc)"
 
 # 1. the update alone: profile (compute vs overhead), 1 vs 2 intra-op threads at quick and paper
@@ -36,12 +37,12 @@ paco bench --case train --size quick --repeats 3 --no-tensorboard --vector-strat
 if command -v py-spy > /dev/null; then
     for mode in all gil; do
         flag=(); [[ $mode == gil ]] && flag=(--gil)
-        rm -rf /tmp/paco-spy-$mode
-        py-spy record -r 250 "${flag[@]}" --format raw -o "/tmp/paco-spy-$mode.txt" -- \
+        rm -rf "$scratch"/paco-spy-$mode
+        py-spy record -r 250 "${flag[@]}" --format raw -o "$scratch/paco-spy-$mode.txt" -- \
             paco train --preset quick --steps 7500 --set exploration_steps=500 --eval-every 7500 \
-            --set eval_episodes=1 --seed 0 --no-progress --no-tensorboard --run-dir /tmp/paco-spy-$mode
+            --set eval_episodes=1 --seed 0 --no-progress --no-tensorboard --run-dir "$scratch"/paco-spy-$mode
     done
-    python results/speed/spy_shares.py /tmp/paco-spy-all.txt /tmp/paco-spy-gil.txt \
+    python results/speed/spy_shares.py "$scratch"/paco-spy-all.txt "$scratch"/paco-spy-gil.txt \
         | tee "$out/idle-pyspy-shares.json"
 fi
 
@@ -51,7 +52,7 @@ if [[ "${FULL:-0}" == 1 ]]; then
     for side in shipped overlap; do
         set_flag=()
         [[ $side == overlap ]] && set_flag=(--set overlap_collection=true)
-        run=/tmp/paco-idle-quick-$side
+        run="$scratch"/paco-idle-quick-$side
         rm -rf "$run"
         start=$(date +%s)
         paco train --preset quick --seed 0 --no-progress --no-tensorboard "${set_flag[@]}" \
