@@ -3,8 +3,8 @@
 A grown layer holds the old K groups followed by the new ones. The old tasks get zeros in
 the new columns of W, so they compose the same weights. A new group is the matching layer
 of a source network composed at some w: the new task's own critic (`continual.sac.NewTaskCritic`)
-for the critic, and for the actor either a freshly drawn actor (``--grow-init fresh``) or Φ
-itself at the best subspace point w* (``--grow-init best``: a new task whose w is one-hot on
+for the critic, and for the actor either a freshly drawn actor (``grow_init="fresh"``) or Φ
+itself at the best subspace point w* (``grow_init="best"``: a new task whose w is one-hot on
 the new group then starts out acting as θ = Φ w*, exactly on the batched path, which composes
 with the same matmul, and to float rounding on the one-sample acting path, which sums the
 groups one by one).

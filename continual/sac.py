@@ -53,7 +53,7 @@ class NewTaskCritic(nn.Module):
     with the shared critic composed at the best subspace point: that one predicts the old
     tasks' values (on a quick base its loss on a new task started near 35,000, against about
     60 for a fresh one), and the actor, which follows its gradient, is led back to the old
-    skills. w_new then learns from the actor's loss alone. With ``--grow-critic search``
+    skills. w_new then learns from the actor's loss alone. With ``grow_critic="search"``
     the single group becomes the new groups of the shared critic after growth (see
     `_grow_and_train`); the default growth starts them from the shared critic at the best
     point instead, since there the actor's new groups can leave the old skill (results

@@ -37,7 +37,7 @@ class SearchResult:
     """The frozen actor the search ran with (bit-identical to the checkpoint's)."""
     critic: nn.Module | None
     """The new task's critic as the gradient search trained it (a `NewTaskCritic`, or the
-    copy of the shared critic with ``--search-start candidate``); None when no SAC ran."""
+    copy of the shared critic with ``search_start="candidate"``); None when no SAC ran."""
     w: Tensor
     score: Score
     log_alpha: float
@@ -132,7 +132,7 @@ def _gradient(agent: MultiTaskSAC, result: SearchResult, opts: ExtendOptions, sc
             result.gave_up_at = step
             phase(bar, f"search gave up at step {step}: its best success, "
                        f"{result.score.success:.2f}, has not risen since step {result.rose_at} "
-                       f"(--search-patience {opts.search_patience})")
+                       f"(extend.search_patience {opts.search_patience})")
             return True
         return reaches(score.success, opts.threshold)
 

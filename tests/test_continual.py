@@ -198,7 +198,7 @@ def test_a_failing_search_gives_up_and_growth_gets_its_steps(smoke, tmp_path):
     assert stage["search"]["gave_up_at"] == stage["search"]["steps"] == 60
     assert stage["growth"]["steps"] == 200 and stage["steps"] == 260
     assert record["options"]["grow_init"] == init and record["options"]["grow_alpha"] == alpha
-    # --grow-w one-hot: 140 updates later w_new is still one-hot on the new group
+    # extend.grow_w=one-hot: 140 updates later w_new is still one-hot on the new group
     assert all(p["w"] == [0.0, 0.0, 1.0] for p in stage["growth"]["curve"])
     assert _agent_state(tmp_path / "ext")["composition"][2].tolist() == [0.0, 0.0, 1.0]
     assert stage["old_tasks"]["max_abs_action_diff"] == 0.0
@@ -208,7 +208,7 @@ def test_a_failing_search_gives_up_and_growth_gets_its_steps(smoke, tmp_path):
 
 
 def test_search_patience_counts_from_the_last_rise_of_the_best_success():
-    """--search-patience: the search gives up once its best success (the candidates' at step
+    """extend.search_patience: the search gives up once its best success (the candidates' at step
     0) has not risen for that many steps; a higher return alone is no rise; 0 never stops."""
     from continual.search import SearchResult
 
@@ -225,7 +225,7 @@ def test_search_patience_counts_from_the_last_rise_of_the_best_success():
 
 
 def test_search_start_candidate_begins_at_the_candidates_temperature(smoke, tmp_path):
-    """--search-start candidate: with no update, the new task keeps the best candidate's log α
+    """extend.search_start=candidate: with no update, the new task keeps the best candidate's log α
     (its task's, or the mean of the old ones for the mean w); fresh starts at log 1 = 0."""
     base = paco.load(smoke).agent
     for start in ("candidate", "fresh"):
@@ -290,7 +290,7 @@ def test_every_growth_recipe_keeps_the_old_tasks_bit_identical(smoke, tmp_path, 
 
 
 def test_grow_critic_shared_starts_the_critics_new_groups_at_the_best_point(smoke, tmp_path):
-    """--grow-critic shared: each critic layer's new group is the base's critic composed at
+    """extend.grow_critic=shared: each critic layer's new group is the base's critic composed at
     the search's best w, so the new task's Q starts as the shared critic's at that point."""
     record = _extend(smoke, tmp_path / "ext", "--new-task", "assembly-v3", "--search-steps", "60",
                      "--set", "extend.search_patience=60", "--eval-every", "60", "--threshold", "1",
@@ -312,8 +312,8 @@ def test_grow_critic_shared_starts_the_critics_new_groups_at_the_best_point(smok
 
 
 def test_search_start_candidate_trains_a_copy_of_the_shared_critic(smoke, tmp_path):
-    """--search-start candidate: the search's critic starts as the base's, composed at w_new;
-    with --grow-critic search, each critic layer's new group is that copy after the search's
+    """extend.search_start=candidate: the search's critic starts as the base's, composed at w_new;
+    with extend.grow_critic=search, each critic layer's new group is that copy after the search's
     few Adam steps, composed at the best w (within lr per step of the base's composition),
     where a fresh search critic gives a new draw; the base's groups are untouched."""
     cfg = json.loads((smoke / "config.json").read_text())["config"]["agent"]
@@ -348,7 +348,7 @@ def test_search_start_candidate_trains_a_copy_of_the_shared_critic(smoke, tmp_pa
 
 
 def test_grow_critic_fresh_draws_the_critics_new_groups_anew(smoke, tmp_path):
-    """--grow-critic: the critic's new groups are the search's critic or a new draw; the actor
+    """extend.grow_critic: the critic's new groups are the search's critic or a new draw; the actor
     and the old groups are the same either way."""
     states = {}
     for critic in ("search", "fresh"):
