@@ -63,7 +63,10 @@ class EnvConfig:
     plateau of a hand held at the handle (Meta-World issue #480; PR #264 suggests 0.4, 1.6).
     Other tasks are unchanged."""
     vector_strategy: str = "sync"
-    """``sync`` steps the envs in this process; ``async`` in one subprocess per task."""
+    """``sync`` steps the envs in this process; ``async`` in one subprocess per task;
+    ``worker`` all the training envs in one child process (`paco.env_worker`), which with
+    ``overlap_collection`` step on a second core while this process updates. Without overlap
+    all three give the same numbers."""
 
 
 @dataclass(frozen=True)
@@ -456,7 +459,8 @@ def _env_checks(e: EnvConfig) -> list[tuple[bool, str]]:
          "env.drawer_open_weights must be two numbers >= 0 (caging, opening)"),
         (e.drawer_open_weights == (1.0, 1.0) or e.reward_version == "v2",
          "env.drawer_open_weights needs env.reward_version v2 (its terms are v2's)"),
-        (e.vector_strategy in ("sync", "async"), "env.vector_strategy must be sync or async"),
+        (e.vector_strategy in ("sync", "async", "worker"),
+         "env.vector_strategy must be sync, async or worker"),
         (1 <= e.episode_length <= 100_000, "env.episode_length must be in [1, 100000]"),
     ]
 

@@ -20,6 +20,7 @@ import numpy as np
 from gymnasium.wrappers import OrderEnforcing, TimeLimit
 
 from paco.config import EnvConfig
+from paco.env_worker import WorkerVectorEnv
 from paco.task_names import (  # noqa: F401 (re-exported for the modules that make envs)
     ALL_TASKS,
     BENCHMARKS,
@@ -121,8 +122,11 @@ class PlannedEpisodes(gym.Wrapper):
 def make_vector_env(tasks: Sequence[str], env: EnvConfig, seed: int,
                     planned: bool = False) -> gym.vector.VectorEnv:
     """One sub-env per task; ``seed`` fixes the goal sets, so train and eval share goals.
-    ``planned`` makes evaluation envs (`PlannedEpisodes`)."""
+    ``planned`` makes evaluation envs (`PlannedEpisodes`); with the ``worker`` strategy they
+    stay in this process (an evaluation acts and steps in turn, so a child would not help)."""
     fns = [partial(make_task_env, t, env, seed, planned=planned) for t in tasks]
+    if env.vector_strategy == "worker" and not planned:
+        return WorkerVectorEnv(fns)
     cls = gym.vector.AsyncVectorEnv if env.vector_strategy == "async" else gym.vector.SyncVectorEnv
     return cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 

@@ -15,6 +15,7 @@ from torch import Tensor
 
 from paco.agent import MultiTaskSAC
 from paco.buffer import TaskReplayBuffer
+from paco.env_worker import WorkerVectorEnv
 from paco.envs import true_next_obs
 from paco.fastpath import flush_subnormals
 
@@ -57,8 +58,8 @@ class ReplayLoop:
 
     def _step_beside(self, actions: np.ndarray, beside: Callable[[], object]) -> EnvStep:
         """``envs.step(actions)`` while ``beside()`` runs in this thread: async envs step in
-        their own processes, others in a worker thread (MuJoCo's step releases the GIL)."""
-        if isinstance(self.envs, gym.vector.AsyncVectorEnv):
+        their own process(es), others in a worker thread (MuJoCo's step releases the GIL)."""
+        if isinstance(self.envs, (gym.vector.AsyncVectorEnv, WorkerVectorEnv)):
             self.envs.step_async(actions)
             finish: Callable[[], EnvStep] = self.envs.step_wait
         else:

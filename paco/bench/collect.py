@@ -22,10 +22,12 @@ from paco.fastpath import one_blas_thread
 
 
 def raw_vector_env(cfg: TrainConfig, seed: int) -> gym.vector.VectorEnv:
-    """The same tasks through ``gym.make_vec`` (Meta-World's own vector entry point)."""
+    """The same tasks through ``gym.make_vec`` (Meta-World's own vector entry point; ``sync``
+    for paco's own ``worker`` strategy, which Meta-World does not have)."""
+    strategy = cfg.env.vector_strategy
     return gym.make_vec(
         "Meta-World/custom-mt-envs",
-        vector_strategy=cfg.env.vector_strategy,
+        vector_strategy="sync" if strategy == "worker" else strategy,
         envs_list=list(task_list(cfg.env)),
         seed=seed,
         max_episode_steps=cfg.env.episode_length,
@@ -65,6 +67,6 @@ def bench_collect(args: argparse.Namespace, device: torch.device) -> dict[str, A
     finally:
         envs.close()
         raw.close()
-    if cfg.env.vector_strategy == "async":  # the envs' CPU time is in their subprocesses
+    if cfg.env.vector_strategy != "sync":  # the envs' CPU time is in their subprocesses
         out["median_cpu_ms"] = out["cpu_ratio"] = out["cpu_ratio_mtsac"] = None
     return out

@@ -39,8 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path,
                         help="trained case: a run folder or checkpoint whose agent to time "
                              "(default: a fresh agent aged as training ages it)")
-    parser.add_argument("--vector-strategy", choices=["sync", "async"],
-                        help="collect and train: sync or async vector envs (default: preset's)")
+    parser.add_argument("--vector-strategy", choices=["sync", "async", "worker"],
+                        help="collect and train: how the envs step (env.vector_strategy; "
+                             "default: the preset's)")
     parser.add_argument("--no-tensorboard", action="store_true",
                         help="train: run without the TensorBoard training curves")
 
