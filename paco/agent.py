@@ -27,6 +27,7 @@ from torch import Tensor, nn
 from paco.config import AgentConfig
 from paco.fastpath import NumpyActor, flush_subnormals, threads_for
 from paco.nn import NETWORKS, Actor, CompositionalLinear, GroupInit, TwinCritic
+from paco.pair import in_pair
 
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0
 """The bounds of every action dimension (the tanh-Gaussian's, and Meta-World's)."""
@@ -439,15 +440,14 @@ class MultiTaskSAC(nn.Module):
         alpha_t = -(log_alpha.detach()[:, None] * entropy_gap).mean(1)
         extreme = self.is_extreme(CRITIC_SHARE * td.loss_per_task + actor_t + alpha_t)
         kept = self.keep(extreme, obs.shape[1])
-        critic_weight = self.cfg.composition_critic_weight  # W's share; a rescale for the rest
-        loss = (critic_weight * sum(kept.only(err).pow(2).sum() for err in td.errors)
-                + 0.5 * kept.only(to_target).pow(2).sum()
+        rest = (0.5 * kept.only(to_target).pow(2).sum()
                 + (alpha[:, None] * kept.only(log_prob)).sum()
                 - (log_alpha[:, None] * kept.only(entropy_gap)).sum()) / kept.samples
 
         optimizers = list(self.optimizers().values())
         _zero_grad(optimizers)
-        loss.backward()
+        self._critic_backward(td, kept)
+        rest.backward()
         self._step_sitting_out(optimizers, extreme, extreme)
         return (extreme, (alpha[:, None] * log_prob - q).detach().mean(1),
                 -log_prob.detach().mean(1))
@@ -459,10 +459,8 @@ class MultiTaskSAC(nn.Module):
         actor, α and the actor's share of W. Returns what `learn_together` returns."""
         extreme = self.is_extreme(td.loss_per_task)
         kept = self.keep(extreme, obs.shape[1])
-        critic_loss = (self.cfg.composition_critic_weight
-                       * sum(kept.only(err).pow(2).sum() for err in td.errors) / kept.samples)
         _zero_grad([self.composition_opt, self.critic_opt])
-        critic_loss.backward()
+        self._critic_backward(td, kept)
         self.critic_opt.step()
 
         _, log_prob, q = self._policy_sample(obs)
@@ -478,6 +476,15 @@ class MultiTaskSAC(nn.Module):
         self._step_sitting_out([self.actor_opt, self.alpha_opt, self.composition_opt],
                                critic_extreme, extreme)
         return extreme, actor_loss_t, -log_prob.detach().mean(1)
+
+    def _critic_backward(self, td: TDErrors, kept: Kept) -> None:
+        """The gradient of the critic loss, Σ_i Σ kept err_i² / samples (times W's share,
+        ``composition_critic_weight``; a rescale for the critics), one backward pass per
+        critic, side by side where two CPUs are free (`paco.pair.in_pair`). Only W is in
+        both; its two contributions add up to the same sum in either order."""
+        weight = self.cfg.composition_critic_weight
+        first, second = (weight * kept.only(err).pow(2).sum() / kept.samples for err in td.errors)
+        in_pair(first.backward, second.backward, self.log_alpha.device)
 
     def _step_sitting_out(self, optimizers: list[torch.optim.Optimizer | None],
                           w_rows: Tensor, alpha_rows: Tensor) -> None:

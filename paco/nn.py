@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from paco.pair import in_pair
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 """The range into which the ``tanh`` std transform squashes the log-std."""
 CLIPPED_LOG_STD_MIN, CLIPPED_LOG_STD_MAX = -10.0, 2.0
@@ -207,7 +209,8 @@ class Actor(nn.Module):
 
 
 class TwinCritic(nn.Module):
-    """Two Q-networks of the same shape; ``forward`` returns both, each ``(*lead, B)``."""
+    """Two Q-networks of the same shape; ``forward`` returns both, each ``(*lead, B)``, computed
+    side by side on two threads where two CPUs are free (`paco.pair.in_pair`)."""
 
     def __init__(self, q1: nn.Module, q2: nn.Module) -> None:
         super().__init__()
@@ -215,7 +218,8 @@ class TwinCritic(nn.Module):
 
     def forward(self, obs: Tensor, action: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
         x = torch.cat([obs, action], dim=-1)
-        return self.q1(x, w).squeeze(-1), self.q2(x, w).squeeze(-1)
+        return in_pair(lambda: self.q1(x, w).squeeze(-1), lambda: self.q2(x, w).squeeze(-1),
+                       x.device)
 
 
 class TaskConditionedNetwork(Protocol):
