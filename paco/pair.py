@@ -1,10 +1,12 @@
 """Two independent pieces of work side by side: the twin critics' forward and backward passes
-run on two threads where the process may use two CPUs (speed code: the numbers are the same
-on one CPU)."""
+run on two threads where a CPU is spare (speed code: the numbers are the same on one
+thread)."""
 
 from __future__ import annotations
 
+import math
 import os
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
@@ -13,7 +15,13 @@ import torch
 
 First = TypeVar("First")
 Second = TypeVar("Second")
+SECOND_THREAD = "auto"
+"""``auto``: a second thread where a CPU is spare (`has_spare_cpu`); ``on``: always (on CPU);
+``off``: never. The numbers are the same either way; only the time differs."""
+SPARE_CPU = 0.5
+"""How much of a CPU the load average must leave free for `in_pair` to use a second thread."""
 _second_thread: ThreadPoolExecutor | None = None
+_spare_checked, _spare = -math.inf, False
 
 
 def _flush_subnormals() -> None:
@@ -22,10 +30,27 @@ def _flush_subnormals() -> None:
     torch.set_flush_denormal(True)
 
 
+def has_spare_cpu(allowed: int, load: float) -> bool:
+    """Whether a second thread finds a CPU: this process may use two or more, and the
+    1-minute load average leaves at least half of one free. On 2 cores busy with two runs the
+    second thread would wait for a core, and updates took 5 % longer with it than without."""
+    return allowed >= 2 and load <= allowed - SPARE_CPU
+
+
+def _spare_cpu() -> bool:
+    """`has_spare_cpu` for this process now, looked up at most once a second."""
+    global _spare_checked, _spare
+    now = time.monotonic()
+    if now - _spare_checked >= 1.0:
+        _spare_checked, _spare = now, has_spare_cpu(len(os.sched_getaffinity(0)),
+                                                    os.getloadavg()[0])
+    return _spare
+
+
 def in_pair(first: Callable[[], First], second: Callable[[], Second],
             device: torch.device) -> tuple[First, Second]:
     """``(first(), second())``, with ``second`` on a second thread while ``first`` runs here,
-    where the work is on CPU and this process may run on more than one CPU; else in turn.
+    where the work is on CPU and `SECOND_THREAD` allows it; else in turn.
 
     For work in which neither writes what the other reads, such as the twin critics' passes:
     torch's ops release the GIL, so at the quick size the pair takes about three quarters of
@@ -34,7 +59,8 @@ def in_pair(first: Callable[[], First], second: Callable[[], Second],
     thread: the second thread runs under this one's.
     """
     global _second_thread
-    if device.type != "cpu" or len(os.sched_getaffinity(0)) < 2:
+    wanted = SECOND_THREAD == "on" or (SECOND_THREAD == "auto" and _spare_cpu())
+    if device.type != "cpu" or not wanted:
         return first(), second()
     if _second_thread is None:
         _second_thread = ThreadPoolExecutor(1, "paco-pair", initializer=_flush_subnormals)

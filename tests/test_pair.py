@@ -1,8 +1,7 @@
 """`paco.pair.in_pair`: the twin critics' passes side by side on two threads. The update's
-numbers do not depend on whether a second CPU is there; the second thread works under the
-caller's autograd modes; its errors reach the caller."""
+numbers do not depend on whether a second thread ran; the second thread works under the
+caller's autograd modes; its errors reach the caller; a busy machine gets no second thread."""
 
-import contextlib
 import os
 import threading
 from dataclasses import replace
@@ -10,39 +9,39 @@ from dataclasses import replace
 import pytest
 import torch
 
+import paco.pair
 from paco.bench.common import make_agent, random_batch, size_config
-from paco.pair import in_pair
+from paco.pair import has_spare_cpu, in_pair
 
 CPUS = sorted(os.sched_getaffinity(0))
 needs_two_cpus = pytest.mark.skipif(len(CPUS) < 2, reason="needs a second CPU")
 
 
-@contextlib.contextmanager
-def on_cpus(cpus):
-    """This process (all its threads) restricted to ``cpus`` inside the block."""
-    before = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, cpus)
-    try:
-        yield
-    finally:
-        os.sched_setaffinity(0, before)
+@pytest.fixture
+def second_thread(monkeypatch):
+    """The second thread wherever there is a second CPU, whatever the load of the machine the
+    tests run on."""
+    monkeypatch.setattr(paco.pair, "SECOND_THREAD", "on")
 
 
-def trained_state(extreme_test: str, cpus) -> dict[str, torch.Tensor]:
+def trained_state(extreme_test: str) -> dict[str, torch.Tensor]:
     torch.manual_seed(0)
     cfg = size_config("tiny")
     cfg = replace(cfg, agent=replace(cfg.agent, extreme_test=extreme_test))
     agent = make_agent(cfg, "paco", torch.device("cpu"))
-    with on_cpus(cpus):
-        for step in range(6):
-            agent.update(random_batch(agent.num_tasks, 16, seed=step))
+    for step in range(6):
+        agent.update(random_batch(agent.num_tasks, 16, seed=step))
     return {k: v.clone() for k, v in agent.state_dict().items()}
 
 
 @needs_two_cpus
 @pytest.mark.parametrize("extreme_test", ["split", "total"])
-def test_updates_give_the_same_bits_on_one_cpu_and_on_two(extreme_test):
-    one, two = trained_state(extreme_test, CPUS[:1]), trained_state(extreme_test, CPUS)
+def test_updates_give_the_same_bits_with_and_without_the_second_thread(extreme_test,
+                                                                       monkeypatch):
+    monkeypatch.setattr(paco.pair, "SECOND_THREAD", "off")
+    one = trained_state(extreme_test)
+    monkeypatch.setattr(paco.pair, "SECOND_THREAD", "on")
+    two = trained_state(extreme_test)
     assert one.keys() == two.keys()
     for key in one:
         assert torch.equal(one[key], two[key]), key
@@ -51,7 +50,7 @@ def test_updates_give_the_same_bits_on_one_cpu_and_on_two(extreme_test):
 
 
 @needs_two_cpus
-def test_the_second_critic_runs_under_the_callers_autograd_modes():
+def test_the_second_critic_runs_under_the_callers_autograd_modes(second_thread):
     agent = make_agent(size_config("tiny"), "paco", torch.device("cpu"))
     batch = random_batch(agent.num_tasks, 4)
     args = (batch["obs"], batch["action"], agent.composition)
@@ -66,16 +65,23 @@ def test_the_second_critic_runs_under_the_callers_autograd_modes():
 
 
 @needs_two_cpus
-def test_in_pair_runs_the_second_on_another_thread_and_returns_both_in_order():
+def test_in_pair_runs_the_second_on_another_thread_and_returns_both_in_order(second_thread,
+                                                                            monkeypatch):
     here = threading.get_ident()
     first, second = in_pair(threading.get_ident, threading.get_ident, torch.device("cpu"))
     assert first == here and second != here
-    with on_cpus(CPUS[:1]):
-        assert in_pair(threading.get_ident, threading.get_ident,
-                       torch.device("cpu")) == (here, here)
+    monkeypatch.setattr(paco.pair, "SECOND_THREAD", "off")
+    assert in_pair(threading.get_ident, threading.get_ident, torch.device("cpu")) == (here, here)
 
 
-def test_an_error_in_the_second_reaches_the_caller_after_the_first_ran():
+def test_a_second_thread_only_where_a_cpu_is_spare():
+    assert has_spare_cpu(allowed=2, load=1.2)
+    assert not has_spare_cpu(allowed=2, load=2.1)  # two runs on two cores
+    assert not has_spare_cpu(allowed=1, load=0.0)
+    assert has_spare_cpu(allowed=16, load=9.0)
+
+
+def test_an_error_in_the_second_reaches_the_caller_after_the_first_ran(second_thread):
     ran = []
 
     def fails():
