@@ -19,9 +19,12 @@ SECOND_THREAD = "auto"
 """``auto``: a second thread where a CPU is spare (`has_spare_cpu`); ``on``: always (on CPU);
 ``off``: never. The numbers are the same either way; only the time differs."""
 SPARE_CPU = 0.5
-"""How much of a CPU the load average must leave free for `in_pair` to use a second thread."""
+"""How much of a CPU, beyond the one this process works on, the other processes must leave
+free for `in_pair` to use a second thread."""
+LOAD_MINUTE = 60.0
+"""The time constant of Linux's 1-minute load average, with which this process's own CPU
+use is averaged too, so that the two can be compared."""
 _second_thread: ThreadPoolExecutor | None = None
-_spare_checked, _spare = -math.inf, False
 
 
 def _flush_subnormals() -> None:
@@ -30,21 +33,37 @@ def _flush_subnormals() -> None:
     torch.set_flush_denormal(True)
 
 
-def has_spare_cpu(allowed: int, load: float) -> bool:
-    """Whether a second thread finds a CPU: this process may use two or more, and the
-    1-minute load average leaves at least half of one free. On 2 cores busy with two runs the
-    second thread would wait for a core, and updates took 5 % longer with it than without."""
-    return allowed >= 2 and load <= allowed - SPARE_CPU
+def has_spare_cpu(allowed: int, load: float, own: float) -> bool:
+    """Whether a second thread finds a CPU: this process may use two or more, and the other
+    processes (the 1-minute ``load`` average less this process's ``own`` average CPU use)
+    leave a CPU and a half free. On 2 cores busy with two runs the second thread waited for a
+    core, and updates took 5 % longer with it than without it."""
+    return allowed >= 2 and load - own <= allowed - 1 - SPARE_CPU
 
 
-def _spare_cpu() -> bool:
+class _Load:
     """`has_spare_cpu` for this process now, looked up at most once a second."""
-    global _spare_checked, _spare
-    now = time.monotonic()
-    if now - _spare_checked >= 1.0:
-        _spare_checked, _spare = now, has_spare_cpu(len(os.sched_getaffinity(0)),
-                                                    os.getloadavg()[0])
-    return _spare
+
+    def __init__(self) -> None:
+        self.wall, self.cpu = time.monotonic(), time.process_time()
+        self.own = 0.0  # this process's CPU use, averaged as the load average is
+        self.spare = False
+        self.checked = -math.inf
+
+    def spare_cpu(self) -> bool:
+        now = time.monotonic()
+        if now - self.checked < 1.0:
+            return self.spare
+        cpu = time.process_time()
+        if now > self.wall:
+            rate = (cpu - self.cpu) / (now - self.wall)
+            self.own += (rate - self.own) * (1 - math.exp(-(now - self.wall) / LOAD_MINUTE))
+        self.wall, self.cpu, self.checked = now, cpu, now
+        self.spare = has_spare_cpu(len(os.sched_getaffinity(0)), os.getloadavg()[0], self.own)
+        return self.spare
+
+
+_load = _Load()
 
 
 def in_pair(first: Callable[[], First], second: Callable[[], Second],
@@ -59,7 +78,7 @@ def in_pair(first: Callable[[], First], second: Callable[[], Second],
     thread: the second thread runs under this one's.
     """
     global _second_thread
-    wanted = SECOND_THREAD == "on" or (SECOND_THREAD == "auto" and _spare_cpu())
+    wanted = SECOND_THREAD == "on" or (SECOND_THREAD == "auto" and _load.spare_cpu())
     if device.type != "cpu" or not wanted:
         return first(), second()
     if _second_thread is None:

@@ -75,10 +75,11 @@ def test_in_pair_runs_the_second_on_another_thread_and_returns_both_in_order(sec
 
 
 def test_a_second_thread_only_where_a_cpu_is_spare():
-    assert has_spare_cpu(allowed=2, load=1.2)
-    assert not has_spare_cpu(allowed=2, load=2.1)  # two runs on two cores
-    assert not has_spare_cpu(allowed=1, load=0.0)
-    assert has_spare_cpu(allowed=16, load=9.0)
+    assert has_spare_cpu(allowed=2, load=1.4, own=1.3)  # this run alone on two cores
+    assert not has_spare_cpu(allowed=2, load=2.6, own=1.2)  # beside another run
+    assert not has_spare_cpu(allowed=1, load=0.0, own=0.0)
+    assert has_spare_cpu(allowed=16, load=9.0, own=1.0)
+    assert not has_spare_cpu(allowed=16, load=16.0, own=1.0)
 
 
 def test_an_error_in_the_second_reaches_the_caller_after_the_first_ran(second_thread):
