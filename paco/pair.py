@@ -16,8 +16,9 @@ import torch
 First = TypeVar("First")
 Second = TypeVar("Second")
 SECOND_THREAD = "auto"
-"""``auto``: a second thread where a CPU is spare (`has_spare_cpu`); ``on``: always (on CPU);
-``off``: never. The numbers are the same either way; only the time differs."""
+"""``auto``: a second thread where torch runs its ops on one thread and a CPU is spare
+(`has_spare_cpu`); ``on``: always (on CPU); ``off``: never. The numbers are the same either
+way; only the time differs."""
 SPARE_CPU = 0.5
 """How much of a CPU, beyond the one this process works on, the other processes must leave
 free for `in_pair` to use a second thread."""
@@ -78,7 +79,10 @@ def in_pair(first: Callable[[], First], second: Callable[[], Second],
     thread: the second thread runs under this one's.
     """
     global _second_thread
-    wanted = SECOND_THREAD == "on" or (SECOND_THREAD == "auto" and _load.spare_cpu())
+    # torch already on several threads (paper-size work: paco.fastpath.threads_for) has the
+    # CPUs to itself
+    wanted = SECOND_THREAD == "on" or (SECOND_THREAD == "auto" and torch.get_num_threads() == 1
+                                       and _load.spare_cpu())
     if device.type != "cpu" or not wanted:
         return first(), second()
     if _second_thread is None:

@@ -74,6 +74,22 @@ def test_in_pair_runs_the_second_on_another_thread_and_returns_both_in_order(sec
     assert in_pair(threading.get_ident, threading.get_ident, torch.device("cpu")) == (here, here)
 
 
+def test_no_second_thread_where_torch_runs_on_several(monkeypatch):
+    monkeypatch.setattr(paco.pair, "SECOND_THREAD", "auto")
+    monkeypatch.setattr(paco.pair._load, "checked", float("inf"))  # as if a CPU were spare
+    monkeypatch.setattr(paco.pair._load, "spare", True)
+    here = threading.get_ident()
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert in_pair(threading.get_ident, threading.get_ident, torch.device("cpu"))[1] != here
+        torch.set_num_threads(2)
+        assert in_pair(threading.get_ident, threading.get_ident,
+                       torch.device("cpu")) == (here, here)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_a_second_thread_only_where_a_cpu_is_spare():
     assert has_spare_cpu(allowed=2, load=1.4, own=1.3)  # this run alone on two cores
     assert not has_spare_cpu(allowed=2, load=2.6, own=1.2)  # beside another run
