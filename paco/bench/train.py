@@ -33,8 +33,10 @@ if TYPE_CHECKING:
 
     from paco.config import TrainConfig
 
-TRAIN_STEPS = {"paper": (50, 100), "quick": (200, 300), "tiny": (10, 20)}
-"""Per size: (exploration, learning) vector steps of each short ``train`` run."""
+TRAIN_STEPS = {"paper": (50, 100), "quick": (100, 1400), "tiny": (10, 20)}
+"""Per size: (exploration, learning) vector steps of each short ``train`` run. At the quick
+size the learning steps dominate, as they do in the full run (1.5 % of it explores), so the
+run's speed on one core and on two is the full run's."""
 TRAIN_RUNS = {"paper": 3, "quick": 3, "tiny": 1}
 """Per size: at most this many short runs in the train case (each builds its envs afresh)."""
 
