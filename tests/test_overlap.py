@@ -124,4 +124,6 @@ def test_bench_train_case_runs_pinned_to_one_core_and_free_side_by_side(capsys):
     assert speedup["in_turn"] == pytest.approx(cores["all_cores"]["env_steps_per_s"]
                                                / cores["one_core"]["env_steps_per_s"])
     assert speedup["overlap"] == pytest.approx(cores["all_cores_overlap"]["env_steps_per_s"]
-                                               / cores["one_core"]["env_steps_per_s"])
+                                               / cores["one_core_overlap"]["env_steps_per_s"])
+    assert speedup["overlap_over_in_turn_on_one"] == pytest.approx(
+        cores["all_cores_overlap"]["env_steps_per_s"] / cores["one_core"]["env_steps_per_s"])

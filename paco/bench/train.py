@@ -120,7 +120,9 @@ def _on_one_core_and_all(cfg: TrainConfig, rounds: int) -> dict[str, Any]:
                          "cores_used": statistics.median(x["cores_used"] for x in v)}
                   for side, v in runs.items()},
         "speedup_on_all_cores": {"in_turn": speedup("all_cores", "one_core"),
-                                 "overlap": speedup("all_cores_overlap", "one_core")},
+                                 "overlap": speedup("all_cores_overlap", "one_core_overlap"),
+                                 "overlap_over_in_turn_on_one": speedup("all_cores_overlap",
+                                                                        "one_core")},
     }
 
 
@@ -129,8 +131,9 @@ def core_lines(result: dict[str, Any]) -> list[str]:
     lines = [f"{'':15} {side:<18} {v['env_steps_per_s']:7.0f} env steps/s on {v['cpus']} "
              f"cpu(s), {v['cores_used']:.2f} cores busy" for side, v in result["cores"].items()]
     speedup = result["speedup_on_all_cores"]
-    lines.append(f"{'':15} all cores / one core: {speedup['in_turn']:.2f}x in turn, "
-                 f"{speedup['overlap']:.2f}x with overlap_collection")
+    lines.append(f"{'':15} all cores / one core, the same run: {speedup['in_turn']:.2f}x in "
+                 f"turn, {speedup['overlap']:.2f}x with overlap_collection; overlapped on all "
+                 f"cores / in turn on one: {speedup['overlap_over_in_turn_on_one']:.2f}x")
     return lines
 
 
