@@ -11,7 +11,6 @@ envs and each vector step is one message each way. The child steps exactly the e
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 import traceback
 from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
@@ -23,9 +22,6 @@ import numpy as np
 from paco.errors import PacoError
 
 EnvFn = Callable[[], gym.Env]
-CHILD_NICENESS = 10
-"""The child yields a CPU to the parent's threads: its step has until the update ends, while
-the update's second thread (`paco.pair.in_pair`) is waited for at once."""
 
 
 def _serve(conn: Connection, env_fns: Sequence[EnvFn]) -> None:
@@ -34,7 +30,6 @@ def _serve(conn: Connection, env_fns: Sequence[EnvFn]) -> None:
 
     # A forked child inherits the parent thread's flush-to-zero flags; it must not run
     # torch, whose thread pool does not survive a fork.
-    os.nice(CHILD_NICENESS)
     try:
         envs = gym.vector.SyncVectorEnv(list(env_fns),
                                         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
