@@ -174,8 +174,8 @@ class TrainConfig:
     save_buffer: bool = False
     """Store the replay buffer in checkpoints, so a resumed run continues exactly."""
     overlap_collection: bool = False
-    """Step the envs (in a worker thread, or the async envs' processes) while the agent updates,
-    so that a second core hides the env step. This changes the algorithm a little: the update
+    """Step the envs (in a worker thread, the async envs' processes or the ``worker`` child)
+    while the agent updates, so that a second core hides the env step (on in ``quick``). This changes the algorithm a little: the update
     beside vector step t draws from the steps before t only, so the actor acting at step t+1
     is one update behind the data (without overlap, the update after step t draws from step t
     too). As many updates as without overlap (one fewer where learning starts at step 0).
@@ -296,7 +296,10 @@ PRESETS: dict[str, TrainConfig] = {
     # transfer base set (reach, door-open, drawer-open) learned only reach in 240k steps there;
     # drawer-close is left out because `paco extend` demonstrates it as the new task.
     "quick": TrainConfig(
-        env=EnvConfig(tasks=("reach-v3", "handle-press-v3", "window-close-v3")),
+        # the envs step in a child process beside each update: both cores of a laptop work
+        # (docs/cpu-speed.md); it learned as in turn over seeds 0-2 (docs/presets.md)
+        env=EnvConfig(tasks=("reach-v3", "handle-press-v3", "window-close-v3"),
+                      vector_strategy="worker"),
         agent=AgentConfig(num_groups=3, hidden=(128, 128), batch_size=384, **CPU_AGENT),
         total_steps=300_000,
         exploration_steps=1500,
@@ -305,6 +308,7 @@ PRESETS: dict[str, TrainConfig] = {
         buffer_per_task=0,
         eval_every=30_000,
         eval_episodes=10,
+        overlap_collection=True,
     ),
     # The smallest real run, for tests and trying the wiring: seconds on a CPU.
     "smoke": TrainConfig(
