@@ -1,6 +1,6 @@
 """`paco.pair.in_pair`: the twin critics' passes side by side on two threads. The update's
 numbers do not depend on whether a second thread ran; the second thread works under the
-caller's autograd modes; its errors reach the caller; a busy machine gets no second thread."""
+caller's autograd modes; its errors reach the caller; timing picks the faster way."""
 
 import os
 import threading
@@ -11,7 +11,7 @@ import torch
 
 import paco.pair
 from paco.bench.common import make_agent, random_batch, size_config
-from paco.pair import has_spare_cpu, in_pair
+from paco.pair import BLOCK, TRIAL_EVERY, PairTimer, in_pair
 
 CPUS = sorted(os.sched_getaffinity(0))
 needs_two_cpus = pytest.mark.skipif(len(CPUS) < 2, reason="needs a second CPU")
@@ -74,10 +74,9 @@ def test_in_pair_runs_the_second_on_another_thread_and_returns_both_in_order(sec
     assert in_pair(threading.get_ident, threading.get_ident, torch.device("cpu")) == (here, here)
 
 
-def test_no_second_thread_where_torch_runs_on_several(monkeypatch):
+def test_no_second_thread_where_torch_runs_on_several(second_thread, monkeypatch):
     monkeypatch.setattr(paco.pair, "SECOND_THREAD", "auto")
-    monkeypatch.setattr(paco.pair._load, "checked", float("inf"))  # as if a CPU were spare
-    monkeypatch.setattr(paco.pair._load, "spare", True)
+    monkeypatch.setattr(paco.pair, "_timer", PairTimer())  # its first block goes threaded
     here = threading.get_ident()
     threads = torch.get_num_threads()
     try:
@@ -90,12 +89,29 @@ def test_no_second_thread_where_torch_runs_on_several(monkeypatch):
         torch.set_num_threads(threads)
 
 
-def test_a_second_thread_only_where_a_cpu_is_spare():
-    assert has_spare_cpu(allowed=2, load=1.4, own=1.3)  # this run alone on two cores
-    assert not has_spare_cpu(allowed=2, load=2.6, own=1.2)  # beside another run
-    assert not has_spare_cpu(allowed=1, load=0.0, own=0.0)
-    assert has_spare_cpu(allowed=16, load=9.0, own=1.0)
-    assert not has_spare_cpu(allowed=16, load=16.0, own=1.0)
+def timed_blocks(timer: PairTimer, seconds_per_call: dict[bool, float], blocks: int) -> list:
+    """Feed ``blocks`` blocks of calls taking ``seconds_per_call[threaded]`` each; return
+    the way each block went."""
+    ways = []
+    for _ in range(blocks):
+        way = timer.threaded()
+        ways.append(way)
+        for _ in range(BLOCK):
+            assert timer.threaded() == way  # a block runs one way throughout
+            timer.record(way, seconds_per_call[way])
+    return ways
+
+
+def test_the_timer_keeps_the_faster_way_and_tries_the_other_now_and_then():
+    timer = PairTimer()
+    ways = timed_blocks(timer, {True: 1.0e-3, False: 1.2e-3}, 2 * TRIAL_EVERY)
+    assert ways[:4] == [True, False, True, False]  # both ways timed first
+    assert ways[4:] == [w != (i % TRIAL_EVERY == TRIAL_EVERY - 1) for i, w in
+                        enumerate([True] * (len(ways) - 4), start=4)]
+    # the machine gets busy: the first block threaded is slower than the last trial in turn,
+    # so the blocks after it go in turn, with a threaded trial at the end of the period
+    slower_now = timed_blocks(timer, {True: 1.3e-3, False: 1.2e-3}, TRIAL_EVERY)
+    assert slower_now == [True] + [False] * (TRIAL_EVERY - 2) + [True]
 
 
 def test_an_error_in_the_second_reaches_the_caller_after_the_first_ran(second_thread):
