@@ -175,11 +175,12 @@ class TrainConfig:
     """Store the replay buffer in checkpoints, so a resumed run continues exactly."""
     overlap_collection: bool = False
     """Step the envs (in a worker thread, the async envs' processes or the ``worker`` child)
-    while the agent updates, so that a second core hides the env step (on in ``quick``). This changes the algorithm a little: the update
-    beside vector step t draws from the steps before t only, so the actor acting at step t+1
-    is one update behind the data (without overlap, the update after step t draws from step t
-    too). As many updates as without overlap (one fewer where learning starts at step 0).
-    Off: the paper's order, collect then update."""
+    while the agent updates, so that a second core hides the env step (on in ``quick``). This
+    changes the algorithm a little: the update beside vector step t draws from the steps
+    before t only, so the actor acting at step t+1 is one update behind the data (without
+    overlap, the update after step t draws from step t too). As many updates as without
+    overlap (one fewer where learning starts at step 0). Off: the paper's order, collect then
+    update."""
     log: LogConfig = field(default_factory=LogConfig)
 
 
