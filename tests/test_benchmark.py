@@ -99,3 +99,28 @@ def test_the_task_list_is_the_documented_draw():
     assert {k: v for k, v in drawn.items() if k != "drawn"} == \
         {k: v for k, v in committed.items() if k != "drawn"}
     assert not set(committed["tasks"]) & (set(committed["base_tasks"]) | set(committed["tuning_tasks"]))
+
+
+def test_a_reference_still_trains_what_the_committed_references_trained(tmp_path):
+    """From commit 288bf12 on, ``--preset quick`` overlaps collection; the runner adds the
+    in-turn settings to the fixed reference command, so a new reference's config is the
+    committed ones' but for the settings a run may change (seed, run folder, device)."""
+    sys.path.insert(0, str(BENCHMARK))
+    try:
+        import benchmark
+    finally:
+        sys.path.remove(str(BENCHMARK))
+    from dataclasses import asdict, replace
+
+    from paco.cli import build_parser
+    from paco.commands.train import train_config_from_args
+    from paco.config import from_dict
+
+    study = json.loads((BENCHMARK / "tasks.json").read_text())
+    job = next(j for j in benchmark.plan(study) if j.side == "ref" and j.seed == 0)
+    argv = benchmark.command(study, job, tmp_path / "ref")[3:]  # after python -m paco.cli
+    cfg = train_config_from_args(build_parser().parse_args(argv))
+    saved = json.loads((BENCHMARK / "runs" / job.name / "config.json").read_text())
+    committed = from_dict(saved["config"] if "config" in saved else saved)
+    assert not cfg.overlap_collection and cfg.env.vector_strategy == "sync"
+    assert asdict(replace(cfg, device=committed.device)) == asdict(committed)

@@ -141,6 +141,12 @@ def finished(job: Job, run: Path, steps: int) -> bool:
         return any(int(float(r["env_steps"])) >= steps for r in csv.DictReader(f))
 
 
+IN_TURN = ["--set", "overlap_collection=false", "--set", "env.vector_strategy=sync"]
+"""Added to a reference's ``paco train --preset quick``: from commit 288bf12 on, ``quick``
+steps its envs beside each update, which the fixed commands predate. With these two settings
+the command trains what it trained when the study was fixed (its config.json records both)."""
+
+
 def command(study: dict, job: Job, run: Path) -> list[str]:
     """What trains ``job`` from where its folder ``run`` stands."""
     python = [sys.executable, "-m", "paco.cli"]
@@ -151,7 +157,10 @@ def command(study: dict, job: Job, run: Path) -> list[str]:
         return [*python, "extend", "--resume", str(run), "--no-progress", "--no-tensorboard"]
     shutil.rmtree(ROOT / run, ignore_errors=True)  # an extension saves only at a stage's end
     fill = {"{task}": job.task or "", "{seed}": str(job.seed), "{run}": str(run)}
-    return [*python, *(fill.get(a, a) for a in study["commands"][job.side][1:])]
+    fixed = [fill.get(a, a) for a in study["commands"][job.side][1:]]
+    if fixed[:3] == ["train", "--preset", "quick"]:
+        fixed += IN_TURN  # the settings every reference ran with before quick overlapped
+    return [*python, *fixed]
 
 
 def one_run(study: dict, job: Job, records: Path, folder: Path) -> str:
