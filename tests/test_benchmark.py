@@ -121,6 +121,6 @@ def test_a_reference_still_trains_what_the_committed_references_trained(tmp_path
     argv = benchmark.command(study, job, tmp_path / "ref")[3:]  # after python -m paco.cli
     cfg = train_config_from_args(build_parser().parse_args(argv))
     saved = json.loads((BENCHMARK / "runs" / job.name / "config.json").read_text())
-    committed = from_dict(saved["config"] if "config" in saved else saved)
+    committed = from_dict(saved["config"])
     assert not cfg.overlap_collection and cfg.env.vector_strategy == "sync"
     assert asdict(replace(cfg, device=committed.device)) == asdict(committed)
