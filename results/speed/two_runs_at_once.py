@@ -17,7 +17,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from paco.bench.common import size_config
-from paco.bench.train import TRAIN_STEPS, child_run_on
+from paco.bench.train import child_run_on, short_run_config
 from paco.provenance import versions
 
 SIDES = {"in_turn_sync": ("sync", False), "overlap_worker": ("worker", True)}
@@ -28,11 +28,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--json")
     args = parser.parse_args()
-    base = size_config("quick")
-    explore, learn = TRAIN_STEPS["quick"]
-    steps = (explore + learn) * 3
-    base = replace(base, total_steps=steps, exploration_steps=explore, eval_every=steps,
-                   eval_episodes=1, log=replace(base.log, tensorboard=False))
+    base = short_run_config(size_config("quick"), "quick", "cpu", tensorboard=False)
     cpus = sorted(os.sched_getaffinity(0))
     speeds: dict[str, list[float]] = {side: [] for side in SIDES}
     with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(2) as pool:
